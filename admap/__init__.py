@@ -5,14 +5,14 @@ from .official_config import UnsupportedConfigError, config_from_official
 __version__ = "0.1.0"
 
 __all__ = ["ADMapConfig", "PRESETS", "get_config", "config_from_official", "UnsupportedConfigError",
-           "build_model", "load_checkpoint", "load_model", "save_checkpoint", "__version__"]
+           "build_model", "load_checkpoint", "load_model", "save_checkpoint", "demo_checkpoint", "__version__"]
 
 
 def __getattr__(name):
     if name == "build_model":
         from .model import build_model
         return build_model
-    if name in ("load_checkpoint", "load_model", "save_checkpoint"):
+    if name in ("load_checkpoint", "load_model", "save_checkpoint", "demo_checkpoint"):
         from . import checkpoint
         return getattr(checkpoint, name)
     raise AttributeError(f"module 'admap' has no attribute {name!r}")

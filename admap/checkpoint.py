@@ -189,3 +189,15 @@ def load_model(path: str | Path, config=None):
     model = build_model(cfg)
     report = load_checkpoint(model, ckpt)
     return model, report
+
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo_fusion.pth"
+
+
+def demo_checkpoint() -> Path:
+    """The trained demo model shipped with the package (``demo_fusion``, trained on synthetic
+    frames by ``python -m admap.train``; its training record is in the checkpoint)."""
+    if not DEMO_CHECKPOINT.is_file():
+        raise CheckpointError(f"{DEMO_CHECKPOINT}: the demo checkpoint is not installed")
+    return DEMO_CHECKPOINT
+

@@ -1,7 +1,7 @@
 """Model configuration: one flat, frozen dataclass and the named presets.
 
 The presets reproduce the four published ADMap configs exactly (nuScenes / Argoverse2,
-fusion / camera-only) plus two tiny ones for fast tests. Official config files are read by
+fusion / camera-only), plus two tiny ones for fast tests and the shipped demo model's. Official config files are read by
 :mod:`admap.official_config` and mapped onto :class:`ADMapConfig`.
 """
 from __future__ import annotations
@@ -41,6 +41,7 @@ class ADMapConfig:
     img_std: tuple[float, float, float] = IMAGENET_STD
     # camera backbone
     resnet_depth: int = 50
+    resnet_base_channels: int = 64
     embed_dims: int = 256
     feat_down_sample: int = 32
     # LSS view transform; pc_range is also the map range of the decoded points
@@ -116,7 +117,7 @@ class ADMapConfig:
 
     @property
     def resnet_out_channels(self) -> int:
-        return 512 if self.resnet_depth in (18, 34) else 2048
+        return self.resnet_base_channels * (8 if self.resnet_depth in (18, 34) else 32)
 
     @property
     def sparse_out_depth(self) -> int:
@@ -185,6 +186,14 @@ _TINY = dict(
     mpn_out_channels=(32, 64), mpn_layer_nums=(1, 1), max_num=10,
 )
 
+# The shipped demo model: tiny_fusion with a quarter-width ResNet-18 (mmdet's
+# ``base_channels=16``), 30 queries, and a finer lidar path (0.3 m voxels, one stride-2
+# stage: the lidar BEV has 0.6 m cells, where tiny_fusion's has 4 m); 1.4 M parameters,
+# trainable on 2 CPU cores and small enough (6 MB) to ship in the package.
+_DEMO = dict(_TINY, resnet_base_channels=16, num_vec=30, max_num=50, num_heads=4, dropout=0.0,
+             lidar_voxel_size=(0.3, 0.3, 0.2), sparse_shape=(100, 200, 41), max_voxels=(16000, 20000),
+             sparse_encoder_channels=((8, 8, 16), (16, 16)), sparse_encoder_paddings=((0, 0, 1), (0, 0)))
+
 PRESETS: dict[str, ADMapConfig] = {
     "nuscenes_fusion": _nuscenes("nuscenes_fusion", "fusion", mpn_test_mode=False),
     "nuscenes_camera": _nuscenes("nuscenes_camera", "camera", mpn_test_mode=True),
@@ -192,6 +201,7 @@ PRESETS: dict[str, ADMapConfig] = {
     "av2_camera": _av2("av2_camera", "camera"),
     "tiny_fusion": ADMapConfig(name="tiny_fusion", modality="fusion", **_TINY),
     "tiny_camera": ADMapConfig(name="tiny_camera", modality="camera", **_TINY),
+    "demo_fusion": ADMapConfig(name="demo_fusion", modality="fusion", **_DEMO),
 }
 
 

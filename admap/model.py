@@ -39,7 +39,7 @@ class ADMap(nn.Module):
     def __init__(self, cfg: ADMapConfig):
         super().__init__()
         self.cfg = cfg
-        self.img_backbone = ResNet(depth=cfg.resnet_depth, out_indices=(3,))
+        self.img_backbone = ResNet(depth=cfg.resnet_depth, base_channels=cfg.resnet_base_channels, out_indices=(3,))
         self.img_neck = FPN(in_channels=[cfg.resnet_out_channels], out_channels=cfg.embed_dims,
                             num_outs=1, start_level=0, add_extra_convs="on_output",
                             relu_before_extra_convs=True)

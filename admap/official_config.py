@@ -314,7 +314,7 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
 
     fields: dict[str, Any] = dict(
         name=name or stem, modality=modality, class_names=tuple(map_classes),
-        resnet_depth=int(bb["depth"]), embed_dims=embed,
+        resnet_depth=int(bb["depth"]), resnet_base_channels=int(bb.get("base_channels", 64)), embed_dims=embed,
         feat_down_sample=int(enc.get("feat_down_sample", 32)),
         pc_range=_tuplify([float(x) for x in _need(enc, "pc_range", "transformer.encoder")]),
         lss_voxel_size=_tuplify([float(x) for x in _need(enc, "voxel_size", "transformer.encoder")]),

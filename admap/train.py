@@ -1,11 +1,11 @@
 """Train ADMap on synthetic frames: full training structure, official losses and optimiser.
 
-    python -m admap.train --config demo_fusion --data synthetic --steps 2000 --out demo.pth \
-        [--seed 0] [--vddl-mode paper|official|off] [--eval-every 500]
+    python -m admap.train --config demo_fusion --data synthetic --steps 4000 --lr 1e-3 --augment \
+        --out demo.pth [--seed 0] [--vddl-mode paper|official|off] [--eval-every 1000] [--init CKPT]
     python -m admap.train --eval CKPT [--eval-frames 40]
 
 Every MPN branch and decoder layer is supervised (:class:`admap.losses.MapCriterion`);
-AdamW (lr 6e-4, weight decay 0.01, image backbone lr x0.1), linear warm-up from lr/3 then
+AdamW (lr 6e-4 by default, weight decay 0.01, image backbone lr x0.1), linear warm-up from lr/3 then
 cosine decay to lr * 1e-3 (the official mmcv schedule, per iteration), gradient-norm
 clipping at 35, batch size 1 (the lidar branch takes one sample).
 
@@ -15,7 +15,8 @@ evaluation. Rendering costs ~0.3-1 s a frame, so each frame is prepared once: de
 (:func:`admap.data.preprocess`) with the lidar points reduced to those the hard voxelizer
 keeps (exactly the same voxels, so the same model outputs) plus its targets, cached on disk
 (``--cache-dir``) and in memory. ``--augment`` adds photometric jitter per camera and random
-lidar point dropout / intensity jitter.
+lidar point dropout / intensity jitter. ``--init CKPT`` continues from a checkpoint (a new
+schedule); the new checkpoint keeps the parent's training record under ``train.init``.
 """
 from __future__ import annotations
 
@@ -41,25 +42,15 @@ from .targets import MapTargets, build_targets
 CACHE_VERSION = 1
 DEFAULT_CACHE = Path.home() / ".cache" / "admap" / "synthetic"
 
-# Configs for training demos that are not presets: overrides of a preset.
-TRAIN_CONFIGS: dict[str, tuple[str, dict]] = {
-    "demo_fusion": ("tiny_fusion", dict(name="demo_fusion", image_scale=0.1, image_size=(96, 160), num_vec=30,
-                                        max_num=50, num_heads=4, dropout=0.0)),
-}
-
 
 def resolve_config(name: str) -> ADMapConfig:
-    """A preset, a demo config of :data:`TRAIN_CONFIGS`, or a JSON file with a config dict."""
+    """A preset (``demo_fusion`` is the shipped demo model's) or a JSON file with a config dict."""
     if name in PRESETS:
         return PRESETS[name]
-    if name in TRAIN_CONFIGS:
-        base, overrides = TRAIN_CONFIGS[name]
-        return PRESETS[base].replace(**overrides)
     path = Path(name)
     if path.is_file():
         return get_config(json.loads(path.read_text()))
-    raise KeyError(f"unknown config {name!r}: not a preset ({sorted(PRESETS)}), a demo config "
-                   f"({sorted(TRAIN_CONFIGS)}) or a JSON file")
+    raise KeyError(f"unknown config {name!r}: not a preset ({sorted(PRESETS)}) or a JSON file")
 
 
 # ----------------------------------------------------------------------------- data
@@ -345,7 +336,7 @@ def _plain(obj):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m admap.train", description=__doc__.split("\n")[0])
     ap.add_argument("--config", default="demo_fusion",
-                    help=f"preset, demo config ({', '.join(TRAIN_CONFIGS)}) or JSON config file")
+                    help="preset (demo_fusion: the shipped demo model) or JSON config file")
     ap.add_argument("--data", default="synthetic", choices=["synthetic"])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--out", type=Path, help="checkpoint path (admap format)")
@@ -398,11 +389,13 @@ def main(argv=None) -> int:
         ap.error("--out is required for training")
     if args.steps < 1:
         ap.error("--steps must be at least 1")
+    parent = None
     if args.init:
-        from .checkpoint import load_model
+        from .checkpoint import load_model, read_checkpoint
 
         model, _ = load_model(args.init)
         cfg = model.cfg
+        parent = {"path": str(args.init), "train": read_checkpoint(args.init).get("train")}
     else:
         from .model import build_model
 
@@ -420,7 +413,8 @@ def main(argv=None) -> int:
     history = train(model, train_samples, tc, eval_samples, out=args.out, progress=progress, log=log,
                     extra={"config_name": cfg.name, "data_seed": args.data_seed, "train_frames": args.train_frames,
                            "eval_seed": args.eval_seed, "eval_frames": args.eval_frames,
-                           "command": " ".join(["python -m admap.train", *(sys.argv[1:] if argv is None else argv)])})
+                           "command": " ".join(["python -m admap.train", *(sys.argv[1:] if argv is None else argv)]),
+                           **({"init": parent} if parent else {})})
     print(f"trained {args.steps} steps in {time.time() - t0:.0f} s; checkpoint {args.out}", file=sys.stderr)
     if history and "mAP" in history[-1]:
         print(json.dumps(history[-1]))

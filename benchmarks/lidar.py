@@ -1,8 +1,11 @@
 """Lidar branch benchmark: voxelization and sparse encoder, PyTorch vs ONNX Runtime vs spconv.
 
-A synthetic nuScenes-like 10-sweep cloud (32-beam spinning lidar over a street: ground
-rings, building facades with gaps, parked cars, poles; ego moving forward; columns x, y,
-z, intensity, time lag) is voxelized and encoded with the paper-size ADMap config by
+Two synthetic nuScenes-like 10-sweep clouds (columns x, y, z, intensity, time lag):
+``street``, a 32-beam spinning lidar over a street (ground rings, building facades with
+gaps, parked cars, poles; ego moving forward; 257k points, 26k voxels), and ``cluttered``,
+the same plus vegetation clumps (347k points, 83k voxels, near the voxel count and encoder
+work of a real nuScenes cloud). Each is voxelized and encoded with the paper-size ADMap
+config (one set of weights, BN calibrated on the street cloud) by
 
 * ours, eager PyTorch;
 * ours, exported to ONNX (dynamo exporter, one graph per stage) on onnxruntime CPU;
@@ -12,7 +15,7 @@ z, intensity, time lag) is voxelized and encoded with the paper-size ADMap confi
 A large fp32 matmul is timed in the same run as a yardstick for the encoder's GFLOP/s
 (counted over the valid rule pairs, i.e. the useful work, and over the padded K-tap gather).
 
-    python benchmarks/lidar.py [--threads 2] [--repeat 7] [--json OUT] [--no-onnx]
+    python benchmarks/lidar.py [--threads 2] [--repeat 7] [--clouds street,cluttered] [--json OUT] [--no-onnx]
 """
 from __future__ import annotations
 
@@ -119,6 +122,26 @@ def synth_cloud(seed: int = 0, sweeps: int = 10, azimuth_steps: int = 1084,
         intensity = rng.uniform(0, 255, len(pts))
         clouds.append(np.column_stack([pts, intensity, np.full(len(pts), dt)]))
     return np.concatenate(clouds).astype(np.float32)
+
+
+def add_clutter(cloud: np.ndarray, n: int, seed: int = 1) -> np.ndarray:
+    """``cloud`` plus ``n`` returns from vegetation and small clutter: Gaussian clumps
+    (sigma 0.2 m) around 1000 centres spread over the range, time lags over the sweeps.
+
+    The street cloud alone packs ~6 points per voxel; real nuScenes 10-sweep clouds spread
+    much more (the reference cloud: 349k points, 77k voxels). With ``n = 90000`` the cloud has
+    347k points and ~83k voxels, and the encoder does ~38 GFLOP (19 G multiply-adds) of
+    useful work, close to that reference.
+    """
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([-15.0, -30.0, -1.84]), np.array([15.0, 30.0, 1.2])
+    centres = rng.uniform(lo, hi, (1000, 3))
+    xyz = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 0.2, (n, 3))
+    extra = np.column_stack([xyz, rng.uniform(0, 255, n), 0.05 * rng.integers(0, 10, n)])
+    return np.concatenate([cloud, extra[rng.permutation(n)]]).astype(np.float32)
+
+
+CLOUDS = {"street": 0, "cluttered": 90000}
 
 
 def init_weights(branch: LidarBranch, points: torch.Tensor, seed: int = 0) -> None:
@@ -315,7 +338,9 @@ def export(module, args, path, dyn):
                       dynamic_shapes=dyn, verbose=False)
 
 
-def run_onnx(branch, points, feats, coords, bev, threads, repeat, rows, res) -> None:
+def onnx_sessions(branch, points, feats, coords, threads, res) -> tuple:
+    """Export voxelization and encoder (one graph each, dynamic point / voxel counts) and
+    open them on onnxruntime CPU."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -332,6 +357,11 @@ def run_onnx(branch, points, feats, coords, bev, threads, repeat, rows, res) -> 
         res["onnx_export_s"] = time.perf_counter() - te
         vox = ort.InferenceSession(f"{tmp}/vox.onnx", opts, providers=["CPUExecutionProvider"])
         enc = ort.InferenceSession(f"{tmp}/enc.onnx", opts, providers=["CPUExecutionProvider"])
+    return vox, enc
+
+
+def run_onnx(sessions, points, feats, coords, bev, repeat, rows, res) -> None:
+    vox, enc = sessions
     pts = points.numpy()
     vname = vox.get_inputs()[0].name
     ms, mib, (of, oc) = timed(lambda: vox.run(None, {vname: pts}), repeat)
@@ -371,26 +401,13 @@ def run_spconv(branch, points, feats, coords, bev, repeat, rows, res) -> None:
             r["ratio_ort_vs_spconv"] = r["ours_ort_ms"]["best"] / r["spconv_ms"]["best"]
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--threads", type=int, default=2, help="intra-op threads for all three")
-    ap.add_argument("--repeat", type=int, default=7, help="timed calls after a warm-up (best and median kept)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime column")
-    ap.add_argument("--json", metavar="OUT", help="also write the results as JSON")
-    args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-
-    t0 = time.perf_counter()
-    cloud = synth_cloud(args.seed)
+def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> tuple[dict, tuple]:
+    """All columns for one cloud; returns its result dict and the ONNX sessions (opened on
+    the first cloud and reused: the graphs are dynamic in points and voxels)."""
     points = torch.from_numpy(cloud)
-    branch = LidarBranch(VOXELIZE, BACKBONE)
-    init_weights(branch, points)
     lo, hi = np.array(VOXELIZE["point_cloud_range"][:3]), np.array(VOXELIZE["point_cloud_range"][3:])
-    res: dict = {"threads": args.threads, "repeat": args.repeat, "torch": torch.__version__, "cpu": platform.processor(),
-                 "points": len(cloud),
-                 "points_in_range": int(((cloud[:, :3] >= lo) & (cloud[:, :3] < hi)).all(1).sum()),
-                 "matmul_gflops": matmul_gflops()}
+    res: dict = {"points": len(cloud),
+                 "points_in_range": int(((cloud[:, :3] >= lo) & (cloud[:, :3] < hi)).all(1).sum())}
     rows: dict[str, dict] = {}
     with torch.no_grad():
         ms, mib, (feats, coords) = timed(lambda: branch.voxel_features(points)[:2], args.repeat)
@@ -405,21 +422,56 @@ def main(argv=None) -> int:
     res["encoder_gflops_useful_torch"] = useful / (best * 1e6)
     res["encoder_gflops_computed_torch"] = computed / (best * 1e6)
     if not args.no_onnx:
-        run_onnx(branch, points, feats, coords, bev, args.threads, args.repeat, rows, res)
+        if sessions is None:
+            sessions = onnx_sessions(branch, points, feats, coords, args.threads, res)
+        run_onnx(sessions, points, feats, coords, bev, args.repeat, rows, res)
     run_spconv(branch, points, feats, coords, bev, args.repeat, rows, res)
+    if "spconv_ms" in rows["encoder"]:
+        res["encoder_gflops_useful_spconv"] = useful / (rows["encoder"]["spconv_ms"]["best"] * 1e6)
     res["rows"] = rows
     res["bev_abs_max"] = float(bev.abs().max())
-    res["wall_s"] = time.perf_counter() - t0
-    _print(res)
+    return res, sessions
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2, help="intra-op threads for all three")
+    ap.add_argument("--repeat", type=int, default=7, help="timed calls after a warm-up (best and median kept)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clouds", default=",".join(CLOUDS),
+                    help=f"comma-separated clouds out of {', '.join(CLOUDS)} (default: all)")
+    ap.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime column")
+    ap.add_argument("--json", metavar="OUT", help="also write the results as JSON")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    names = [c for c in args.clouds.split(",") if c]
+    unknown = sorted(set(names) - set(CLOUDS))
+    if unknown:
+        ap.error(f"unknown cloud(s) {unknown}; choose from {sorted(CLOUDS)}")
+
+    t0 = time.perf_counter()
+    street = synth_cloud(args.seed)
+    out: dict = {"threads": args.threads, "repeat": args.repeat, "torch": torch.__version__,
+                 "cpu": platform.processor(), "matmul_gflops": matmul_gflops(), "clouds": {}}
+    branch = LidarBranch(VOXELIZE, BACKBONE)
+    init_weights(branch, torch.from_numpy(street))
+    sessions = None
+    for name in names:
+        cloud = add_clutter(street, CLOUDS[name], args.seed + 1) if CLOUDS[name] else street
+        res, sessions = bench_cloud(branch, cloud, args, sessions)
+        out["clouds"][name] = res
+        _print(name, res, out)
+    out["wall_s"] = time.perf_counter() - t0
+    print(f"wall {out['wall_s']:.0f} s")
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+        Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
 
-def _print(res: dict) -> None:
-    print(f"cloud: {res['points']} points, {res['points_in_range']} in range, {res['voxels']} voxels "
+def _print(name: str, res: dict, run: dict) -> None:
+    print(f"\ncloud {name!r}: {res['points']} points, {res['points_in_range']} in range, {res['voxels']} voxels "
           f"(cap {VOXELIZE['max_voxels'][1]}, {res['points_per_voxel_at_cap']} at the point cap); "
-          f"threads={res['threads']}; torch {res['torch']}; spconv {res['spconv']}")
+          f"threads={run['threads']}; torch {run['torch']}; spconv {res['spconv']}")
     cols = [("ours torch", "ours_torch"), ("ours ORT", "ours_ort"), ("spconv", "spconv")]
     head = f"{'stage':<10}" + "".join(f"{c:>14}{'MiB':>7}" for c, _ in cols) + f"{'torch/sp':>10}{'ORT/sp':>9}"
     print(head)
@@ -435,15 +487,17 @@ def _print(res: dict) -> None:
         for key in ("ratio_torch_vs_spconv", "ratio_ort_vs_spconv"):
             line += f"{r[key]:>9.2f}x" if key in r else f"{'-':>9} "
         print(line)
-    print(f"ms = best of {res['repeat']} calls (medians in --json); MiB = peak resident-memory "
+    print(f"ms = best of {run['repeat']} calls (medians in --json); MiB = peak resident-memory "
           f"growth during one call; ratios = best / best. fp32 matmul 2048^3: "
-          f"{res['matmul_gflops']:.1f} GFLOP/s")
+          f"{run['matmul_gflops']:.1f} GFLOP/s")
     print(f"encoder work: {res['encoder_gflop_useful']:.2f} GFLOP useful (active taps), "
           f"{res['encoder_gflop_computed']:.2f} GFLOP computed (gathered blocks) -> torch "
           f"{res['encoder_gflops_useful_torch']:.1f} useful GFLOP/s, "
-          f"{res['encoder_gflops_computed_torch']:.1f} computed GFLOP/s")
+          f"{res['encoder_gflops_computed_torch']:.1f} computed GFLOP/s"
+          + (f"; spconv {res['encoder_gflops_useful_spconv']:.1f} useful GFLOP/s"
+             if "encoder_gflops_useful_spconv" in res else ""))
     for k in ("ort_voxel_coords_equal", "ort_voxel_feats_max_err", "ort_bev_max_err",
-              "spconv_same_voxel_set", "spconv_bev_max_err", "bev_abs_max", "onnx_export_s", "wall_s"):
+              "spconv_same_voxel_set", "spconv_bev_max_err", "bev_abs_max", "onnx_export_s"):
         if k in res:
             v = res[k]
             print(f"  {k}: {v:.3g}" if isinstance(v, float) else f"  {k}: {v}")

@@ -1,9 +1,10 @@
 """The main job end to end: export the default model, serve it, post a frame, draw the answer.
 
-    python scripts/demo.py [--config tiny_fusion] [--out artifacts/demo]
+    python scripts/demo.py [--random [--config tiny_fusion]] [--out artifacts/demo]
 
-1. export the default model (the trained demo checkpoint when it ships in admap/assets,
-   else seeded random weights) with export/to_onnx.py;
+1. export the default model with export/to_onnx.py: the trained demo checkpoint shipped in
+   admap/assets (demo_fusion), or seeded random weights of ``--config`` with ``--random``
+   (or when the checkpoint is not installed);
 2. write a synthetic sensor frame (six 1600x900 images, calibration, a 10-sweep cloud);
 3. start the HTTP service on a free loopback port and wait until it is ready;
 4. post the frame with the client, print the map elements;
@@ -12,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import socket
@@ -53,21 +55,29 @@ def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 300) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="tiny_fusion", help="preset of the default model (default tiny_fusion)")
+    ap.add_argument("--random", action="store_true", help="seeded random weights instead of the shipped demo model")
+    ap.add_argument("--config", default="tiny_fusion", help="preset for --random (default tiny_fusion)")
     ap.add_argument("--out", default="artifacts/demo", help="output folder")
-    ap.add_argument("--seed", type=int, default=0, help="synthetic frame seed")
+    ap.add_argument("--seed", type=int, default=2026, help="synthetic frame seed (training used 0, evaluation 1000)")
+    ap.add_argument("--score-thr", type=float, help="lowest score printed and drawn "
+                    "(default 0.3 for the trained model, 0 for random weights)")
     args = ap.parse_args(argv)
     out = (REPO / args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
-    model_dir = out / f"model_{args.config}"
-    demo_ckpt = ASSETS / f"demo_{args.config}.pth"
+    demo_ckpt = ASSETS / "demo_fusion.pth"
+    trained = demo_ckpt.is_file() and not args.random
+    if trained:
+        digest = hashlib.sha256(demo_ckpt.read_bytes()).hexdigest()[:12]
+        model_dir = out / f"model_demo_fusion_{digest}"
+        export = [py, "export/to_onnx.py", demo_ckpt, "--out", model_dir]
+    else:
+        model_dir = out / f"model_{args.config}_random"
+        export = [py, "export/to_onnx.py", "--init", "random", "--seed", "0", "--config", args.config,
+                  "--out", model_dir]
+    score_thr = args.score_thr if args.score_thr is not None else (0.3 if trained else 0.0)
     if not (model_dir / "manifest.json").exists():
-        if demo_ckpt.exists():
-            _run([py, "export/to_onnx.py", demo_ckpt, "--out", model_dir])
-        else:
-            _run([py, "export/to_onnx.py", "--init", "random", "--seed", "0", "--config", args.config,
-                  "--out", model_dir])
+        _run(export)
     frames = out / "frames"
     _run([py, "-m", "admap.data.synthetic", "--out", frames, "--seed", args.seed, "--count", 1])
     frame_dir = next(p for p in sorted(frames.iterdir()) if (p / "calibration.json").exists())
@@ -80,7 +90,7 @@ def main(argv=None) -> int:
     try:
         _wait_ready(url, server)
         pred = out / "response.json"
-        _run([py, "-m", "serve.client", frame_dir, "--url", url, "--json", pred, "--score-threshold", "0.0"])
+        _run([py, "-m", "serve.client", frame_dir, "--url", url, "--json", pred, "--score-threshold", score_thr])
         response = json.loads(pred.read_text())
     finally:
         server.terminate()
@@ -90,7 +100,7 @@ def main(argv=None) -> int:
     viz_pred = out / "pred_eval_layout.json"
     viz_pred.write_text(json.dumps({"frames": [{"id": frame_dir.name, "elements": elements}]}))
     picture = out / "demo.png"
-    _run([py, "-m", "admap.viz", frame_dir, "--pred", viz_pred, "--score-thr", "0.0", "--out", picture])
+    _run([py, "-m", "admap.viz", frame_dir, "--pred", viz_pred, "--score-thr", score_thr, "--out", picture])
     print(f"\n{len(elements)} map elements from model {response.get('model_id')}; picture: {picture}")
     return 0
 
