@@ -102,10 +102,7 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     voxels = padded.index_select(0, src.reshape(-1)).reshape(*src.shape, points.shape[1])
 
     vkey = skey.index_select(0, kstart)
-    coors = torch.stack([torch.div(vkey, gy * gz, rounding_mode="floor"),
-                         torch.remainder(torch.div(vkey, gz, rounding_mode="floor"), gy),
-                         torch.remainder(vkey, gz)], dim=1)
-    return voxels, coors, num_points
+    return voxels, _key_coords(vkey, gy, gz), num_points
 
 
 def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
@@ -156,10 +153,14 @@ def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
     voxels = voxels.reshape(m, max_num_points, c)
 
     vkey = skey.index_select(0, kstart)
-    coors = torch.stack([torch.div(vkey, gy * gz, rounding_mode="floor"),
-                         torch.remainder(torch.div(vkey, gz, rounding_mode="floor"), gy),
-                         torch.remainder(vkey, gz)], dim=1).long()
-    return voxels, coors, num_points
+    return voxels, _key_coords(vkey, gy, gz).long(), num_points
+
+
+def _key_coords(key: Tensor, gy: int, gz: int) -> Tensor:
+    """(x, y, z) voxel indices of linear keys ``(x * gy + y) * gz + z``."""
+    return torch.stack([torch.div(key, gy * gz, rounding_mode="floor"),
+                        torch.remainder(torch.div(key, gz, rounding_mode="floor"), gy),
+                        torch.remainder(key, gz)], dim=1)
 
 
 def _slot_to_sorted(slots: Tensor, kstart: Tensor, max_num_points: int) -> Tensor:

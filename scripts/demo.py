@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import socket
@@ -24,7 +23,10 @@ import urllib.request
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-ASSETS = REPO / "admap" / "assets"
+sys.path.insert(0, str(REPO))
+
+from admap.checkpoint import DEMO_CHECKPOINT  # noqa: E402
+from admap.runtime import sha256_file  # noqa: E402
 
 
 def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
@@ -65,12 +67,10 @@ def main(argv=None) -> int:
     out = (REPO / args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
-    demo_ckpt = ASSETS / "demo_fusion.pth"
-    trained = demo_ckpt.is_file() and not args.random
+    trained = DEMO_CHECKPOINT.is_file() and not args.random
     if trained:
-        digest = hashlib.sha256(demo_ckpt.read_bytes()).hexdigest()[:12]
-        model_dir = out / f"model_demo_fusion_{digest}"
-        export = [py, "export/to_onnx.py", demo_ckpt, "--out", model_dir]
+        model_dir = out / f"model_demo_fusion_{sha256_file(DEMO_CHECKPOINT)[:12]}"
+        export = [py, "export/to_onnx.py", DEMO_CHECKPOINT, "--out", model_dir]
     else:
         model_dir = out / f"model_{args.config}_random"
         export = [py, "export/to_onnx.py", "--init", "random", "--seed", "0", "--config", args.config,
