@@ -4,5 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
 . .venv/bin/activate
-export ADMAP_SHARED=${ADMAP_SHARED:-$(cd .. && pwd)/shared}
+# golden fixtures: $ADMAP_SHARED, else ../shared (see tests/conftest.py)
 exec python -m pytest -q "$@"

@@ -1,4 +1,5 @@
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -13,10 +14,22 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _shared_root() -> Path:
+    """``$ADMAP_SHARED``, else ``../shared`` beside this checkout, else ``../shared`` beside
+    the local repository it was cloned from (a clone made elsewhere, e.g. in a temp dir)."""
     env = os.environ.get("ADMAP_SHARED")
     if env:
         return Path(env)
-    return REPO.parent / "shared"
+    here = REPO.parent / "shared"
+    if here.exists():
+        return here
+    try:
+        origin = subprocess.run(["git", "-C", str(REPO), "config", "--get", "remote.origin.url"],
+                                capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        origin = ""
+    if origin and Path(origin).is_dir() and (Path(origin).resolve().parent / "shared").exists():
+        return Path(origin).resolve().parent / "shared"
+    return here
 
 
 SHARED = _shared_root()

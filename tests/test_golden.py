@@ -8,6 +8,10 @@ from .conftest import GOLDEN
 FIXTURES = sorted(p.name for p in GOLDEN.iterdir() if (p / "meta.json").exists()) if GOLDEN.exists() else []
 
 
+def test_golden_fixtures_present(golden_root):
+    assert FIXTURES, f"no golden fixtures (meta.json) under {golden_root}"
+
+
 @pytest.mark.parametrize("name", FIXTURES)
 def test_golden_fixture(name, golden_root):
     fixture, results = run_fixture(golden_root / name)
