@@ -10,19 +10,26 @@ site is active:
   (``p_out = (p_in + padding - k * dilation) / stride``, integral and inside the output
   grid), output grid ``(size + 2 * padding - dilation * (kernel - 1) - 1) // stride + 1``.
 
-Both run as *gather -> one matmul*: a dense lookup grid of site indices (with an empty
+Both run as *gather -> matmul*: a dense lookup grid of site indices (with an empty
 border, so taps need no bounds test) gives, for every output site, the (M_out, K) table of
 input rows (absent taps point to an appended zero row); the gathered (M_out, K * Cin) block
-is multiplied by the weight reshaped to (K * Cin, Cout). There is no scatter-add: the only
-scatters write unique indices (lookup grids) or the same value at repeated indices (output
+is multiplied by the weight reshaped to (K * Cin, Cout). Taps are listed plane by plane
+along the last kernel axis (z for this encoder). There is no scatter-add: the only scatters
+write unique indices (lookup grids) or the same value at repeated indices (output
 occupancy), so results are exact and deterministic in PyTorch and after ONNX export, and
 site counts stay data dependent (``NonZero``) without any branch on tensor values.
+
+Inference in eager mode groups the output sites by the span of kernel planes that hold an
+active input (``TapPlan``): a site on top of a surface has nothing above it, so its group
+gathers and multiplies only the planes at and below it. That skips about a third of the
+padded work on lidar scans, and the blocks are gathered into one reused buffer.
 
 Weights keep the layout of the spconv copy vendored by mmdet3d: (k0, k1, k2, Cin, Cout).
 """
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Sequence
 
 import torch
@@ -103,70 +110,236 @@ def linear_index(coords: Tensor, spatial_shape: Sequence[int]) -> Tensor:
 
 
 def tap_rules(out_coords: Tensor, source: SparseTensor, kernel: Int3, stride: Int3,
-              padding: Int3, dilation: Int3) -> Tensor:
+              padding: Int3, dilation: Int3, dtype: torch.dtype = torch.long) -> Tensor:
     """(M_out, K) input row read by every output site and kernel tap; M_in where absent.
 
-    Row-major taps over (k0, k1, k2); ``p_in = p_out * stride - padding + k * dilation``.
+    Taps are plane-major (k2 outermost, then k0, k1), matching ``plane_major_weight``;
+    ``p_in = p_out * stride - padding + k * dilation``. ``dtype`` int32 halves the table
+    for eager inference.
     """
-    border = tuple(max(p, (k - 1) * d - p, 0) for k, p, d in zip(kernel, padding, dilation))
+    border = _border(kernel, padding, dilation)
     shape = source.padded_shape(border)
     base = out_coords * torch.tensor((1,) + tuple(stride), device=out_coords.device) \
         + torch.tensor((0,) + tuple(b - p for b, p in zip(border, padding)), device=out_coords.device)
     step = (shape[1] * shape[2], shape[2], 1)
     taps = torch.zeros((), dtype=torch.long)
-    for axis in range(3):
+    for axis in (2, 0, 1):
         t = torch.arange(kernel[axis]) * (dilation[axis] * step[axis])
         taps = (taps[..., None] + t).reshape(-1)
     taps = taps.to(out_coords.device)
-    return source.lookup(border)[linear_index(base, shape)[:, None] + taps[None, :]].long()
+    lookup = source.lookup(border)
+    index = linear_index(base, shape)
+    if dtype == torch.int32 and lookup.dtype == torch.int32:
+        index = (index.to(torch.int32)[:, None] + taps.to(torch.int32)[None, :]).reshape(-1)
+        return lookup.index_select(0, index).reshape(-1, taps.numel())
+    return lookup[index[:, None] + taps[None, :]].to(dtype)
+
+
+def plane_major_weight(weight: Tensor) -> Tensor:
+    """(k0, k1, k2, Cin, Cout) weight as (K, Cin, Cout) in the tap order of ``tap_rules``."""
+    return weight.permute(2, 0, 1, 3, 4).reshape(-1, weight.shape[3], weight.shape[4])
+
+
+PLAN_MIN_ROWS = 256
+
+
+class TapPlan:
+    """A rule table split for eager inference: output rows grouped by the span of kernel
+    planes (along k2) that hold an active input; each group gathers and multiplies only
+    the taps of its span, a contiguous range of the plane-major taps.
+
+    ``groups`` are ``(row0, row1, tap0, tap1, rules)`` over the rows sorted by group, with
+    the group's (rows, tap1 - tap0) table; ``order`` lists the original row of each sorted
+    row and ``inverse`` puts the sorted rows back in order (both None when no reordering was
+    needed). Groups under ``min_rows`` rows join the full span,
+    so GEMMs stay large.
+    """
+
+    def __init__(self, rules: Tensor, num_inputs: int, planes: int, min_rows: int | None = None):
+        m, k = rules.shape
+        min_rows = PLAN_MIN_ROWS if min_rows is None else min_rows
+        per_plane = k // planes
+        present = rules.reshape(m, planes, per_plane).amin(2) < num_inputs
+        first = torch.full((m,), planes - 1, dtype=torch.long, device=rules.device)
+        last = torch.zeros_like(first)
+        for p in range(planes):
+            first = torch.where(present[:, planes - 1 - p], planes - 1 - p, first)
+            last = torch.where(present[:, p], p, last)
+        group = first * planes + torch.maximum(first, last)
+        counts = torch.bincount(group, minlength=planes * planes)
+        small = (counts < min_rows) & (counts > 0)
+        if bool(small.any()):
+            group = torch.where(small, planes - 1, torch.arange(len(counts)))[group]
+            counts = torch.bincount(group, minlength=planes * planes)
+        counts = counts.tolist()
+        self.rows = m
+        if max(counts, default=0) == m:
+            self.order, self.inverse = None, None
+        else:
+            self.order = torch.sort(group.to(torch.uint8), stable=True).indices if planes <= 16 \
+                else torch.argsort(group, stable=True)
+            self.inverse = torch.empty_like(self.order).index_copy_(0, self.order, torch.arange(m))
+        ordered = rules if self.order is None else rules.index_select(0, self.order)
+        self.groups, row = [], 0
+        for g, n in enumerate(counts):
+            if n:
+                lo, hi = (g // planes) * per_plane, (g % planes + 1) * per_plane
+                self.groups.append((row, row + n, lo, hi, ordered[row:row + n, lo:hi].contiguous()))
+                row += n
+
+
+def _border(kernel: Int3, padding: Int3, dilation: Int3) -> Int3:
+    """Empty cells on each side of the lookup grid so that every tap stays inside it."""
+    return tuple(max(p, (k - 1) * d - p, 0) for k, p, d in zip(kernel, padding, dilation))
 
 
 def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padding: Int3,
                           dilation: Int3) -> tuple[Tensor, Int3]:
     """Active output sites of a sparse conv, (M_out, 4) in row-major order, and their grid.
 
-    Every cell ``p_out = (p_in + padding - k * dilation) / stride`` that is integral and
-    inside the output grid for some active ``p_in`` and tap ``k``.
+    Every cell ``p_out`` whose window ``p_out * stride - padding + k * dilation`` holds an
+    active input: the occupancy of the bordered lookup grid OR-reduced over the taps, one
+    axis at a time, with strided slices.
     """
     out_shape = conv_output_shape(source.spatial_shape, kernel, stride, padding, dilation)
-    coords = source.coords
-    lin = coords[:, 0].reshape(-1, 1, 1, 1)
-    for axis in range(3):
-        taps = torch.arange(kernel[axis], device=coords.device) * dilation[axis]
-        t = coords[:, axis + 1, None] + padding[axis] - taps
-        q = torch.div(t, stride[axis], rounding_mode="floor")
-        ok = (q * stride[axis] == t) & (q >= 0) & (q < out_shape[axis])
-        q = torch.where(ok, q, torch.full_like(q, out_shape[axis]))
-        view = [-1, 1, 1, 1]
-        view[axis + 1] = kernel[axis]
-        lin = lin * (out_shape[axis] + 1) + q.reshape(view)
-    dumped = tuple(o + 1 for o in out_shape)
-    hit = torch.zeros(source.batch_size * math.prod(dumped), dtype=torch.bool, device=coords.device)
-    hit = hit.index_fill(0, lin.reshape(-1), 1).reshape(source.batch_size, *dumped)
-    return torch.nonzero(hit[:, :out_shape[0], :out_shape[1], :out_shape[2]]), out_shape
+    border = _border(kernel, padding, dilation)
+    occ = source.lookup(border).reshape(source.batch_size, *source.padded_shape(border)) \
+        < source.coords.shape[0]
+    for axis in (2, 1, 0):
+        start = border[axis] - padding[axis]
+        hit = None
+        for k in range(kernel[axis]):
+            first = start + k * dilation[axis]
+            taps = occ.narrow(axis + 1, first, (out_shape[axis] - 1) * stride[axis] + 1) \
+                if out_shape[axis] > 0 else occ.narrow(axis + 1, 0, 0)
+            taps = taps[(slice(None),) * (axis + 1) + (slice(None, None, stride[axis]),)]
+            hit = taps if hit is None else hit | taps
+        occ = hit
+    return torch.nonzero(occ), out_shape
 
 
-GATHER_BLOCK_ELEMENTS = 1 << 20
+GATHER_BLOCK_ELEMENTS = 1 << 21
+
+
+GATHER_BLOCK_ROWS = (128, 1 << 30)
+
+
+def _blocks(rows: int, width: int) -> int:
+    """Rows per gathered block: the (rows, width) block stays in cache (about twice as fast
+    as one huge block)."""
+    lo, hi = GATHER_BLOCK_ROWS
+    return min(max(lo, GATHER_BLOCK_ELEMENTS // width), hi)
 
 
 def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
     """sum_k features[rules[:, k]] @ weight[k] with absent taps (index M) reading zeros.
 
     ``weight`` is (K, Cin, Cout). The gathered (rows, K * Cin) block feeds one GEMM. In
-    eager mode the output rows are processed in chunks whose block stays in cache
-    (``GATHER_BLOCK_ELEMENTS``), about twice as fast as one huge block; traced or exported
-    graphs use one block, since their row count is symbolic.
+    eager mode the output rows are processed in chunks (``GATHER_BLOCK_ELEMENTS``);
+    traced or exported graphs use one block, since their row count is symbolic.
     """
     k, cin, cout = weight.shape
     rows = torch.cat([features, features.new_zeros(1, cin)])
     w = weight.reshape(k * cin, cout)
     m = rules.shape[0]
-    step = max(128, GATHER_BLOCK_ELEMENTS // (k * cin))
+    step = _blocks(m, k * cin)
     if exporting() or m <= step:
         return rows.index_select(0, rules.reshape(-1)).reshape(m, k * cin) @ w
     parts = [rows.index_select(0, rules[i:i + step].reshape(-1)).reshape(-1, k * cin) @ w
              for i in range(0, m, step)]
     return torch.cat(parts)
+
+
+def _onednn_linear():
+    """oneDNN's fp32 linear with a fused ReLU (``torch.ops.mkldnn._linear_pointwise``) and
+    its weight pre-packing, or None where this PyTorch build lacks them."""
+    try:
+        if torch.backends.mkldnn.is_available():
+            return (torch.ops.mkldnn._linear_pointwise.default,
+                    torch.ops.mkldnn._reorder_linear_weight.default)
+    except (AttributeError, RuntimeError):
+        pass
+    return None
+
+
+ONEDNN_LINEAR = _onednn_linear()
+ONEDNN_MIN_CHANNELS = 64
+ONEDNN_MIN_ROWS = 1024
+
+
+def _zero_padded(features: Tensor) -> Tensor:
+    """``features`` with an appended zero row (the target of absent taps): the storage of a
+    ``planned_matmul`` output already has it, anything else is copied."""
+    base = features._base
+    if base is not None and base.dim() == 2 and base.shape[0] == features.shape[0] + 1 \
+            and base.shape[1] == features.shape[1] and base.data_ptr() == features.data_ptr() \
+            and base.is_contiguous() and not bool(base[-1].any()):
+        return base
+    return torch.cat([features, features.new_zeros(1, features.shape[1])])
+
+
+def _padded_empty(like: Tensor, rows: int, cols: int) -> Tensor:
+    out = like.new_empty(rows + 1, cols)
+    out[rows].zero_()
+    return out
+
+
+def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor | None = None,
+                   residual: Tensor | None = None, relu: bool = False,
+                   packed: dict | None = None) -> Tensor:
+    """``relu(gather_matmul(...) + bias + residual)`` over a ``TapPlan``, for eager inference
+    (it writes through ``out=``, so it has no autograd).
+
+    Every block is gathered into one reused buffer and multiplied straight into its rows of
+    the output, each group with only the weight taps of its span; bias, residual and ReLU are
+    applied to the block while it is in cache. Wide outputs use oneDNN's GEMM, which scales
+    better than MKL's over two threads at 64+ channels. The result is a view of storage
+    with a zero row after it, which the next conv gathers from without a copy. ``packed``
+    keeps oneDNN's packed weights per tap span across calls (the caller clears it when the
+    weight changes).
+    """
+    k, cin, cout = weight.shape
+    table = _zero_padded(features)
+    store = _padded_empty(features, plan.rows, cout)
+    out = store[:plan.rows]
+    sizes = [min(b - a, _blocks(b - a, (hi - lo) * cin)) * (hi - lo) for a, b, lo, hi, _ in plan.groups]
+    buf = features.new_empty(max(sizes, default=0), cin)
+    zero = features.new_zeros(cout) if bias is None else bias
+    for a, b, lo, hi, rules in plan.groups:
+        kc = (hi - lo) * cin
+        w = weight[lo:hi].reshape(kc, cout)
+        onednn = ONEDNN_LINEAR is not None and cout >= ONEDNN_MIN_CHANNELS and b - a >= ONEDNN_MIN_ROWS
+        step = _blocks(b - a, kc)
+        if onednn:
+            linear, pack = ONEDNN_LINEAR
+            wp = None if packed is None else packed.get((lo, hi))
+            if wp is None:
+                wp = pack(w.t().contiguous(), step)
+                if packed is not None:
+                    packed[(lo, hi)] = wp
+            w = wp
+        for i in range(0, b - a, step):
+            idx = rules[i:i + step].reshape(-1)
+            block = torch.index_select(table, 0, idx, out=buf[:idx.numel()]).view(-1, kc)
+            dst = out[a + i:a + i + block.shape[0]]
+            if onednn:
+                fuse = "relu" if relu and residual is None else "none"
+                dst.copy_(linear(block, w, zero, fuse, [None] if fuse == "relu" else [], ""))
+            else:
+                torch.addmm(zero, block, w, out=dst)
+            if residual is not None:
+                dst.add_(residual[a + i:a + i + block.shape[0]] if plan.order is None
+                         else residual.index_select(0, plan.order[a + i:a + i + block.shape[0]]))
+            if relu and (residual is not None or not onednn):
+                dst.relu_()
+    if plan.inverse is None:
+        return out
+    final = _padded_empty(features, plan.rows, cout)
+    torch.index_select(out, 0, plan.inverse, out=final[:plan.rows])
+    return final[:plan.rows]
+
+
+_PACKED: "weakref.WeakKeyDictionary[nn.Module, tuple]" = weakref.WeakKeyDictionary()
 
 
 class SparseModule(nn.Module):
@@ -204,30 +377,59 @@ class _SparseConvNd(SparseModule):
     def _geometry(self) -> tuple:
         return (self.kernel_size, self.stride, self.padding, self.dilation)
 
-    def forward(self, x: SparseTensor, scale: Tensor | None = None,
-                shift: Tensor | None = None) -> SparseTensor:
-        """The conv, optionally followed by the per-channel affine ``y * scale + shift`` (an
-        eval-mode BatchNorm folded into the weight columns)."""
+    def forward(self, x: SparseTensor, scale: Tensor | None = None, shift: Tensor | None = None,
+                residual: Tensor | None = None, relu: bool = False) -> SparseTensor:
+        """``relu(conv(x) * scale + shift + residual)``: the conv, optionally followed by a
+        per-channel affine (an eval-mode BatchNorm folded into the weight columns), a
+        residual add of output-site features and a ReLU."""
         geom = self._geometry()
-        if self.subm:
-            key = ("subm",) + geom
-            if key not in x.cache:
-                x.cache[key] = tap_rules(x.coords, x, *geom)
-            out_coords, out_shape, rules, cache = x.coords, x.spatial_shape, x.cache[key], x.cache
-        else:
-            out_coords, out_shape = strided_output_coords(x, *geom)
-            rules, cache = tap_rules(out_coords, x, *geom), None
-        w = self.weight.reshape(-1, self.in_channels, self.out_channels)
+        w = plane_major_weight(self.weight)
         bias = self.bias
         if scale is not None:
             w = w * scale
             bias = shift if bias is None else bias * scale + shift
         elif shift is not None:
             bias = shift if bias is None else bias + shift
-        feats = gather_matmul(x.features, rules, w)
-        if bias is not None:
-            feats = feats + bias
+        planned = not exporting() and not (torch.is_grad_enabled()
+                                           and (w.requires_grad or x.features.requires_grad))
+        dtype = torch.int32 if planned else torch.long
+        if self.subm:
+            out_coords, out_shape, cache = x.coords, x.spatial_shape, x.cache
+            key = ("subm", dtype) + geom
+            if key not in cache:
+                cache[key] = tap_rules(x.coords, x, *geom, dtype=dtype)
+            rules = cache[key]
+        else:
+            out_coords, out_shape = strided_output_coords(x, *geom)
+            rules, cache = tap_rules(out_coords, x, *geom, dtype=dtype), None
+        if planned:
+            plan_key = ("plan",) + geom
+            plan = x.cache.get(plan_key) if self.subm else None
+            if plan is None:
+                plan = TapPlan(rules, x.features.shape[0], self.kernel_size[2])
+                if self.subm:
+                    x.cache[plan_key] = plan
+            feats = planned_matmul(x.features, plan, w, bias, residual, relu,
+                                   self._packed_weights(scale))
+        else:
+            feats = gather_matmul(x.features, rules, w)
+            if bias is not None:
+                feats = feats + bias
+            if residual is not None:
+                feats = feats + residual
+            if relu:
+                feats = torch.relu(feats)
         return SparseTensor(feats, out_coords, out_shape, x.batch_size, cache)
+
+    def _packed_weights(self, scale: Tensor | None) -> dict:
+        """Cache of oneDNN-packed weights for eager inference, valid while the weight and the
+        folded BatchNorm scale are unchanged (in-place updates bump ``_version``)."""
+        key = (self.weight.data_ptr(), self.weight._version,
+               None if scale is None else tuple(scale.tolist()))
+        cache = _PACKED.get(self)
+        if cache is None or cache[0] != key:
+            cache = _PACKED[self] = (key, {})
+        return cache[1]
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "

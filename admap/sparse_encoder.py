@@ -38,8 +38,9 @@ class SparseSequential(nn.Sequential, SparseModule):
             affine = nxt.folded() if isinstance(layer, _SparseConvNd) and isinstance(nxt, SparseBatchNorm) \
                 else None
             if affine is not None:
-                x = layer(x, *affine)
-                i += 2
+                relu = i + 2 < len(layers) and isinstance(layers[i + 2], nn.ReLU)
+                x = layer(x, *affine, relu=relu)
+                i += 3 if relu else 2
                 continue
             if isinstance(layer, SparseModule):
                 x = layer(x)
@@ -119,10 +120,8 @@ class SparseBasicBlock(SparseModule):
     def forward(self, x: SparseTensor) -> SparseTensor:
         a1, a2 = self.bn1.folded(), self.bn2.folded()
         if a1 is not None and a2 is not None:
-            out = self.conv1(x, *a1)
-            out = out.replace_feature(torch.relu_(out.features))
-            out = self.conv2(out, *a2)
-            return out.replace_feature(torch.relu_(out.features.add_(x.features)))
+            out = self.conv1(x, *a1, relu=True)
+            return self.conv2(out, *a2, residual=x.features, relu=True)
         out = self.conv1(x)
         out = out.replace_feature(self.relu(self.bn1(out.features)))
         out = self.conv2(out)

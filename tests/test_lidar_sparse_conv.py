@@ -155,3 +155,84 @@ def test_forward_fused_equals_conv_then_affine():
         got = conv(SparseTensor(feats, coords, SHAPE, 2), scale, shift)
         assert torch.equal(got.coords, ref.coords)
         torch.testing.assert_close(got.features, ref.features * scale + shift, rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture(params=["mkl", "onednn"])
+def planned_paths(request, monkeypatch):
+    """Eager inference path with every plan group kept (no merging of small groups) and
+    either GEMM backend forced."""
+    monkeypatch.setattr(sc, "PLAN_MIN_ROWS", 1)
+    if request.param == "onednn":
+        if sc.ONEDNN_LINEAR is None:
+            pytest.fail("this PyTorch build has no oneDNN linear; the onednn path is untested")
+        monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1)
+        monkeypatch.setattr(sc, "ONEDNN_MIN_ROWS", 0)
+    else:
+        monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1 << 30)
+    return request.param
+
+
+@pytest.mark.parametrize("cls,kw", CASES)
+def test_planned_inference_matches_dense(cls, kw, planned_paths):
+    """The eager no-grad path (plane-span groups, reused gather buffer, out= GEMMs) on the
+    same rules as the dense reference, with several groups present."""
+    coords, feats = random_sites(1, n=400)
+    conv = cls(3, 4, **kw)
+    with torch.no_grad():
+        x = SparseTensor(feats, coords, SHAPE, 2)
+        out = conv(x)
+        ref, _ = dense_reference(conv, coords, feats, SHAPE, 2)
+    torch.testing.assert_close(out.dense(), ref, rtol=1e-5, atol=1e-5)
+    if conv.subm and conv.kernel_size[2] == 3:
+        plan = x.cache[("plan",) + conv._geometry()]
+        assert len(plan.groups) > 1 and plan.inverse is not None
+
+
+def test_plan_groups_skip_absent_planes():
+    """A row gathers only the planes (along k2) between its first and last active one:
+    site 0 has neighbours below (site 2) and above (site 1), site 1 only below, site 2 only
+    above, site 3 none."""
+    coords = torch.tensor([[0, 4, 4, 4], [0, 4, 4, 5], [0, 5, 5, 3], [0, 1, 1, 1]])
+    x = SparseTensor(torch.ones(4, 1), coords, SHAPE, 1)
+    rules = sc.tap_rules(coords, x, (3, 3, 3), (1, 1, 1), (1, 1, 1), (1, 1, 1), dtype=torch.int32)
+    plan = sc.TapPlan(rules, 4, 3, min_rows=1)
+    spans = {}
+    for a, b, lo, hi, sub in plan.groups:
+        for row in plan.order[a:b].tolist():
+            spans[row] = (lo, hi)
+        assert sub.shape == (b - a, hi - lo)
+    assert spans == {0: (0, 27), 1: (0, 18), 2: (9, 27), 3: (9, 18)}
+    merged = sc.TapPlan(rules, 4, 3, min_rows=2)
+    assert [(a, b, lo, hi) for a, b, lo, hi, _ in merged.groups] == [(0, 4, 0, 27)]
+    assert merged.order is None
+
+
+def test_planned_epilogue_and_chaining(planned_paths):
+    """Fused bias + residual + ReLU equal the separate ops, and a planned output (a view
+    with a zero row after it) feeds the next conv unchanged."""
+    coords, feats = random_sites(4, n=500)
+    c1, c2 = SubMConv3d(3, 6, 3, padding=1), SubMConv3d(6, 3, 3, padding=1)
+    scale, shift = torch.rand(6) + 0.5, torch.randn(6)
+    with torch.no_grad():
+        y = c1(SparseTensor(feats, coords, SHAPE, 2), scale, shift, relu=True)
+        assert y.features._base is not None and not y.features._base[-1].any()
+        z = c2(y, residual=feats, relu=True)
+    ref1 = torch.relu(c1(SparseTensor(feats, coords, SHAPE, 2)).features * scale + shift)
+    ref2 = torch.relu(c2(SparseTensor(ref1, coords, SHAPE, 2)).features + feats)
+    torch.testing.assert_close(y.features, ref1, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(z.features, ref2, rtol=1e-5, atol=1e-5)
+
+
+def test_packed_weights_follow_weight_updates(monkeypatch):
+    """oneDNN weights packed in an earlier call are not reused after the weight changes."""
+    if sc.ONEDNN_LINEAR is None:
+        pytest.fail("this PyTorch build has no oneDNN linear")
+    monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1)
+    monkeypatch.setattr(sc, "ONEDNN_MIN_ROWS", 0)
+    coords, feats = random_sites(5, n=300)
+    conv = SubMConv3d(3, 4, 3, padding=1)
+    with torch.no_grad():
+        first = conv(SparseTensor(feats, coords, SHAPE, 2)).features.clone()
+        conv.weight.mul_(2)
+        second = conv(SparseTensor(feats, coords, SHAPE, 2)).features
+    torch.testing.assert_close(second, 2 * first, rtol=1e-5, atol=1e-5)
