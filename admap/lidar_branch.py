@@ -9,7 +9,7 @@ import torch
 from torch import Tensor, nn
 
 from .sparse_encoder import SparseEncoder
-from .voxelize import Voxelization, voxel_mean
+from .voxelize import Voxelization
 
 
 class LidarBranch(nn.Module):
@@ -28,9 +28,9 @@ class LidarBranch(nn.Module):
 
     def voxel_features(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,)."""
-        voxels, coors, num_points = self.voxelize(points)
+        means, coors, num_points = self.voxelize.means(points)
         coords = torch.cat([torch.zeros_like(coors[:, :1]), coors], dim=1)
-        return voxel_mean(voxels, num_points), coords, num_points
+        return means, coords, num_points
 
     def forward(self, points: Tensor) -> Tensor:
         feats, coords, _ = self.voxel_features(points)

@@ -179,12 +179,14 @@ class TapPlan:
             self.order = torch.sort(group.to(torch.uint8), stable=True).indices if planes <= 16 \
                 else torch.argsort(group, stable=True)
             self.inverse = torch.empty_like(self.order).index_copy_(0, self.order, torch.arange(m))
-        ordered = rules if self.order is None else rules.index_select(0, self.order)
         self.groups, row = [], 0
         for g, n in enumerate(counts):
             if n:
                 lo, hi = (g // planes) * per_plane, (g % planes + 1) * per_plane
-                self.groups.append((row, row + n, lo, hi, ordered[row:row + n, lo:hi].contiguous()))
+                taps = rules.narrow(1, lo, hi - lo)
+                sub = taps.contiguous() if self.order is None \
+                    else taps.index_select(0, self.order[row:row + n])
+                self.groups.append((row, row + n, lo, hi, sub))
                 row += n
 
 

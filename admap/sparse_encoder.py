@@ -20,10 +20,11 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from .sparse_conv import SparseConv3d, SparseModule, SparseTensor, SubMConv3d, _SparseConvNd
+from .sparse_conv import SparseConv3d, SparseModule, SparseTensor, SubMConv3d, _SparseConvNd, linear_index
 from .tracing import exporting
 
 _CONVS = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d}
+SORT_INPUT_SITES = True
 
 
 class SparseSequential(nn.Sequential, SparseModule):
@@ -184,8 +185,17 @@ class SparseEncoder(nn.Module):
                                                conv_type="SparseConv3d")
 
     def forward_sparse(self, voxel_features: Tensor, coors: Tensor, batch_size: int) -> SparseTensor:
-        """Run all sparse layers; ``coors`` (M, 4) are [b, x, y, z]."""
-        x = SparseTensor(voxel_features, coors.long(), self.sparse_shape, batch_size)
+        """Run all sparse layers; ``coors`` (M, 4) are [b, x, y, z].
+
+        Eager mode first sorts the sites in grid order (the order every strided conv
+        produces), so that neighbouring sites, and the rows each block gathers, lie close
+        in memory; the dense output does not depend on the order.
+        """
+        coors = coors.long()
+        if SORT_INPUT_SITES and not exporting() and coors.shape[0] > 1:
+            order = torch.argsort(linear_index(coors, self.sparse_shape))
+            voxel_features, coors = voxel_features.index_select(0, order), coors.index_select(0, order)
+        x = SparseTensor(voxel_features, coors, self.sparse_shape, batch_size)
         x = self.conv_input(x)
         x = self.encoder_layers(x)
         return self.conv_out(x)

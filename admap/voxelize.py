@@ -105,55 +105,99 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     return voxels, _key_coords(vkey, gy, gz), num_points
 
 
+class _SortedVoxels:
+    """The eager front half of hard voxelization: kept points sorted by voxel key (ties in
+    input order) and the kept voxels in first-appearance order.
+
+    ``idx`` kept point indices, ``skey``/``spos`` sorted keys and their positions in ``idx``,
+    ``starts``/``sizes`` the runs of equal keys, ``kept`` the first ``max_voxels`` runs by
+    first appearance. Per-axis ops run on strided columns of the (N, C) points (no
+    transpose); the linear key is formed in float32 (exact: cells and key are integers
+    below 2**24), finiteness of each feature channel is ``f - f == 0``, and keys are int32
+    for the stable sort.
+    """
+
+    def __init__(self, points: Tensor, voxel_size: Sequence[float],
+                 point_cloud_range: Sequence[float], max_voxels: int):
+        dims = grid_size(point_cloud_range, voxel_size)
+        self.gy, self.gz = dims[1], dims[2]
+        vs = np.asarray(voxel_size, dtype=np.float32)
+        lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
+        key = keep = None
+        for axis in range(3):
+            cell = points[:, axis].sub(float(lo[axis])).div_(float(vs[axis])).floor_()
+            ok = (cell >= 0) & (cell < dims[axis])
+            keep = ok if keep is None else keep.logical_and_(ok)
+            key = cell if key is None else key.mul_(dims[axis]).add_(cell)
+        for axis in range(3, points.shape[1]):
+            f = points[:, axis]
+            keep.logical_and_(f.sub(f) == 0)
+        self.idx = torch.nonzero(keep)[:, 0]
+        self.skey, self.spos = torch.sort(key.index_select(0, self.idx).to(torch.int32), stable=True)
+        k = self.skey.shape[0]
+        self.is_start = torch.ones(k, dtype=torch.bool, device=points.device)
+        torch.ne(self.skey[1:], self.skey[:-1], out=self.is_start[1:])
+        self.starts = torch.nonzero(self.is_start)[:, 0]
+        self.sizes = torch.diff(self.starts, append=self.starts.new_full((1,), k))
+        first = self.spos.index_select(0, self.starts)
+        voxel_at = torch.full((k,), -1, dtype=torch.long, device=points.device)
+        voxel_at.index_copy_(0, first, torch.arange(self.starts.shape[0], device=points.device))
+        self.kept = voxel_at[voxel_at >= 0][:max_voxels]
+
+    def coords(self) -> Tensor:
+        """(M, 3) int64 (x, y, z) of the kept voxels."""
+        return _key_coords(self.skey.index_select(0, self.starts.index_select(0, self.kept)),
+                           self.gy, self.gz).long()
+
+
 def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
                          point_cloud_range: Sequence[float], max_num_points: int,
                          max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
     """``hard_voxelize`` in eager mode: the same float32 cells and rules in fewer, faster
-    passes. The (N, C) points are transposed once so that every per-axis op runs on a
-    contiguous vector; the linear key is formed in float32 (exact: cells and key are
-    integers below 2**24), finiteness is ``sum(p * 0) == 0`` (NaN iff a channel is not
-    finite), keys are int32 for the stable sort, and the voxel slots are filled by one
-    gather + ``index_copy_`` of the used slots only."""
-    dims = grid_size(point_cloud_range, voxel_size)
-    gx, gy, gz = dims
-    dev = points.device
-    n, c = points.shape
-    cols = points.t().contiguous()
-    vs = np.asarray(voxel_size, dtype=np.float32)
-    lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
-    key = None
-    keep = None
-    for axis in range(3):
-        cell = cols[axis].sub(float(lo[axis])).div_(float(vs[axis])).floor_()
-        ok = (cell >= 0) & (cell < dims[axis])
-        keep = ok if keep is None else keep.logical_and_(ok)
-        key = cell if key is None else key.mul_(dims[axis]).add_(cell)
-    if c > 3:
-        keep.logical_and_(cols[3:].mul(0).sum(0) == 0)
-    idx = torch.nonzero(keep)[:, 0]
-    skey, spos = torch.sort(key.index_select(0, idx).to(torch.int32), stable=True)
-    k = skey.shape[0]
-    is_start = torch.ones(k, dtype=torch.bool, device=dev)
-    torch.ne(skey[1:], skey[:-1], out=is_start[1:])
-    starts = torch.nonzero(is_start)[:, 0]
-    sizes = torch.diff(starts, append=starts.new_full((1,), k))
-    first = spos.index_select(0, starts)
-    voxel_at = torch.full((k,), -1, dtype=torch.long, device=dev)
-    voxel_at.index_copy_(0, first, torch.arange(starts.shape[0], device=dev))
-    kept = voxel_at[voxel_at >= 0][:max_voxels]
-
-    m = kept.shape[0]
-    kstart = starts.index_select(0, kept)
-    num_points = torch.clamp(sizes.index_select(0, kept), max=max_num_points)
+    passes (``_SortedVoxels``); the voxel slots are filled by one gather + ``index_copy_``
+    of the used slots only."""
+    sv = _SortedVoxels(points, voxel_size, point_cloud_range, max_voxels)
+    m, c, dev = sv.kept.shape[0], points.shape[1], points.device
+    kstart = sv.starts.index_select(0, sv.kept)
+    num_points = torch.clamp(sv.sizes.index_select(0, sv.kept), max=max_num_points)
     used = (torch.arange(max_num_points, device=dev) < num_points[:, None]).reshape(-1)
     slots = torch.nonzero(used)[:, 0]
-    src = idx.index_select(0, spos.index_select(0, _slot_to_sorted(slots, kstart, max_num_points)))
+    src = sv.idx.index_select(0, sv.spos.index_select(0, _slot_to_sorted(slots, kstart, max_num_points)))
     voxels = points.new_zeros(m * max_num_points, c)
     voxels.index_copy_(0, slots, points.index_select(0, src))
-    voxels = voxels.reshape(m, max_num_points, c)
+    return voxels.reshape(m, max_num_points, c), sv.coords(), num_points
 
-    vkey = skey.index_select(0, kstart)
-    return voxels, _key_coords(vkey, gy, gz).long(), num_points
+
+def _voxel_means_eager(points: Tensor, voxel_size: Sequence[float],
+                       point_cloud_range: Sequence[float], max_num_points: int,
+                       max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``hard_voxelize`` + ``voxel_mean`` in eager mode without the padded voxels: the
+    first ``max_num_points`` sorted points of every run are summed by one ``index_add_``
+    (serial over the sorted points, so deterministic)."""
+    sv = _SortedVoxels(points, voxel_size, point_cloud_range, max_voxels)
+    run = torch.cumsum(sv.is_start, 0) - 1
+    rank = torch.arange(run.shape[0], device=points.device) - sv.starts.index_select(0, run)
+    sorted_points = points.index_select(0, sv.idx.index_select(0, sv.spos))
+    sorted_points.mul_((rank < max_num_points).to(points.dtype)[:, None])
+    sums = points.new_zeros(sv.starts.shape[0], points.shape[1]).index_add_(0, run, sorted_points)
+    num_points = torch.clamp(sv.sizes.index_select(0, sv.kept), max=max_num_points)
+    means = sums.index_select(0, sv.kept) / num_points.to(points.dtype).clamp(min=1)[:, None]
+    return means, sv.coords(), num_points
+
+
+def hard_voxelize_mean(points: Tensor, voxel_size: Sequence[float],
+                       point_cloud_range: Sequence[float], max_num_points: int,
+                       max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Voxel means (M, C), coords (M, 3) and point counts (M,): ``hard_voxelize`` followed
+    by ``voxel_mean``, fused in eager mode (no padded voxels are built)."""
+    if points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
+    points = points.float()
+    if not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24:
+        return _voxel_means_eager(points, voxel_size, point_cloud_range, max_num_points, max_voxels)
+    voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range,
+                                              max_num_points, max_voxels)
+    return voxel_mean(voxels, num_points), coors, num_points
 
 
 def _key_coords(key: Tensor, gy: int, gz: int) -> Tensor:
@@ -213,9 +257,18 @@ class Voxelization(nn.Module):
         self.grid_size = grid_size(self.point_cloud_range, self.voxel_size)
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        cap = self.max_voxels[0] if self.training else self.max_voxels[1]
         return hard_voxelize(points, self.voxel_size, self.point_cloud_range,
-                             self.max_num_points, cap)
+                             self.max_num_points, self.cap)
+
+    @property
+    def cap(self) -> int:
+        """The voxel cap of the current mode (train or test)."""
+        return self.max_voxels[0] if self.training else self.max_voxels[1]
+
+    def means(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Voxel means (M, C), coords (M, 3) and counts (M,); see ``hard_voxelize_mean``."""
+        return hard_voxelize_mean(points, self.voxel_size, self.point_cloud_range,
+                                  self.max_num_points, self.cap)
 
     def extra_repr(self) -> str:
         return (f"voxel_size={self.voxel_size}, point_cloud_range={self.point_cloud_range}, "

@@ -2,18 +2,25 @@
 
 Two synthetic nuScenes-like 10-sweep clouds (columns x, y, z, intensity, time lag):
 ``street``, a 32-beam spinning lidar over a street (ground rings, building facades with
-gaps, parked cars, poles; ego moving forward; 257k points, 26k voxels), and ``cluttered``,
-the same plus vegetation clumps (347k points, 83k voxels, near the voxel count and encoder
-work of a real nuScenes cloud). Each is voxelized and encoded with the paper-size ADMap
-config (one set of weights, BN calibrated on the street cloud) by
+gaps, parked cars, poles; ego moving forward; 257k points, 58 % in range, 26k voxels), and
+``cluttered``, the same plus vegetation clumps (347k points, 69 % in range, 83k voxels: the
+point and voxel counts of the reference cloud in issue 3, 349k points and 77k voxels, with
+about twice its ~20 GFLOP of encoder work, since the clumps give each voxel more active
+neighbours). With flat ground and the HDL-32E beam pattern about two thirds of the returns
+land in the 30 m x 60 m range, more than the third of a real nuScenes sweep. Each cloud is
+voxelized and encoded with the paper-size ADMap config (one set of weights, BN calibrated on
+the street cloud) by
 
-* ours, eager PyTorch;
-* ours, exported to ONNX (dynamo exporter, one graph per stage) on onnxruntime CPU;
-* spconv 2.3.8 CPU (``PointToVoxel`` and ``SubMConv3d``/``SparseConv3d`` with the same
-  weights, on our voxels), when importable.
+* ours, eager PyTorch (``LidarBranch.voxel_features``, i.e. voxel means, and the
+  plane-span grouped encoder of ``admap.sparse_conv.planned_matmul``);
+* ours, exported to ONNX (dynamo exporter, one graph per stage; the encoder graph gathers
+  all K taps in one block) on onnxruntime CPU;
+* spconv 2.3.8 CPU (``PointToVoxel``, which returns the padded voxels without a mean, and
+  ``SubMConv3d``/``SparseConv3d`` with the same weights, on our voxels), when importable.
 
 A large fp32 matmul is timed in the same run as a yardstick for the encoder's GFLOP/s
-(counted over the valid rule pairs, i.e. the useful work, and over the padded K-tap gather).
+(counted over the valid rule pairs, i.e. the useful work, over the plane-span taps that eager
+inference gathers, and over the padded K-tap gather of the exported graph).
 
     python benchmarks/lidar.py [--threads 2] [--repeat 7] [--clouds street,cluttered] [--json OUT] [--no-onnx]
 """
@@ -35,7 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from admap.lidar_branch import LidarBranch  # noqa: E402
-from admap.sparse_conv import SparseConv3d, SubMConv3d, strided_output_coords, tap_rules  # noqa: E402
+from admap.sparse_conv import SparseConv3d, SubMConv3d, TapPlan, strided_output_coords, tap_rules  # noqa: E402
 from admap.sparse_encoder import SparseBasicBlock, SparseSequential  # noqa: E402
 
 VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
@@ -236,19 +243,23 @@ def matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
     return 2 * n**3 / (ms["best"] * 1e-3) / 1e9
 
 
-def encoder_flops(backbone, feats, coords) -> tuple[float, float]:
-    """(useful, computed) FLOPs of the encoder's convolutions on these voxels: useful counts
-    the taps that hit an active site, computed counts every tap of the gathered block."""
-    useful, computed = 0.0, 0.0
+def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
+    """(useful, planned, padded) FLOPs of the encoder's convolutions on these voxels: useful
+    counts the taps that hit an active site, planned the taps that eager inference gathers
+    (``TapPlan`` plane spans), padded every tap of the (M_out, K) block of the exported
+    graph."""
+    useful, planned, padded = 0.0, 0.0, 0.0
 
     def hook(mod, inp):
-        nonlocal useful, computed
+        nonlocal useful, planned, padded
         x, geom = inp[0], mod._geometry()
         out = x.coords if mod.subm else strided_output_coords(x, *geom)[0]
         rules = tap_rules(out, x, *geom)
         per_tap = 2 * mod.in_channels * mod.out_channels
         useful += per_tap * float((rules < x.features.shape[0]).sum())
-        computed += per_tap * rules.numel()
+        plan = TapPlan(rules, x.features.shape[0], mod.kernel_size[2])
+        planned += per_tap * sum((b - a) * (hi - lo) for a, b, lo, hi, _ in plan.groups)
+        padded += per_tap * rules.numel()
 
     hooks = [m.register_forward_pre_hook(hook) for m in backbone.modules()
              if isinstance(m, (SubMConv3d, SparseConv3d))]
@@ -256,7 +267,7 @@ def encoder_flops(backbone, feats, coords) -> tuple[float, float]:
         backbone(feats, coords, 1)
     for h in hooks:
         h.remove()
-    return useful, computed
+    return useful, planned, padded
 
 
 def spconv_encoder(backbone):
@@ -416,16 +427,19 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
         rows["encoder"] = {"ours_torch_ms": ms, "ours_torch_mib": mib}
     res["voxels"] = int(feats.shape[0])
     res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == VOXELIZE["max_num_points"]).sum())
-    useful, computed = encoder_flops(branch.backbone, feats, coords)
-    res["encoder_gflop_useful"], res["encoder_gflop_computed"] = useful / 1e9, computed / 1e9
+    useful, planned, padded = encoder_flops(branch.backbone, feats, coords)
+    res["encoder_gflop_useful"] = useful / 1e9
+    res["encoder_gflop_planned"], res["encoder_gflop_padded"] = planned / 1e9, padded / 1e9
     best = rows["encoder"]["ours_torch_ms"]["best"]
     res["encoder_gflops_useful_torch"] = useful / (best * 1e6)
-    res["encoder_gflops_computed_torch"] = computed / (best * 1e6)
+    res["encoder_gflops_planned_torch"] = planned / (best * 1e6)
     if not args.no_onnx:
         if sessions is None:
             sessions = onnx_sessions(branch, points, feats, coords, args.threads, res)
         run_onnx(sessions, points, feats, coords, bev, args.repeat, rows, res)
     run_spconv(branch, points, feats, coords, bev, args.repeat, rows, res)
+    if "ours_ort_ms" in rows["encoder"]:
+        res["encoder_gflops_useful_ort"] = useful / (rows["encoder"]["ours_ort_ms"]["best"] * 1e6)
     if "spconv_ms" in rows["encoder"]:
         res["encoder_gflops_useful_spconv"] = useful / (rows["encoder"]["spconv_ms"]["best"] * 1e6)
     res["rows"] = rows
@@ -491,11 +505,13 @@ def _print(name: str, res: dict, run: dict) -> None:
           f"growth during one call; ratios = best / best. fp32 matmul 2048^3: "
           f"{run['matmul_gflops']:.1f} GFLOP/s")
     print(f"encoder work: {res['encoder_gflop_useful']:.2f} GFLOP useful (active taps), "
-          f"{res['encoder_gflop_computed']:.2f} GFLOP computed (gathered blocks) -> torch "
-          f"{res['encoder_gflops_useful_torch']:.1f} useful GFLOP/s, "
-          f"{res['encoder_gflops_computed_torch']:.1f} computed GFLOP/s"
-          + (f"; spconv {res['encoder_gflops_useful_spconv']:.1f} useful GFLOP/s"
-             if "encoder_gflops_useful_spconv" in res else ""))
+          f"{res['encoder_gflop_planned']:.2f} GFLOP gathered by eager torch (plane spans), "
+          f"{res['encoder_gflop_padded']:.2f} GFLOP in the exported graph (all taps)")
+    print(f"useful GFLOP/s: torch {res['encoder_gflops_useful_torch']:.1f} "
+          f"({res['encoder_gflops_planned_torch']:.1f} on the gathered work)"
+          + (f", ORT {res['encoder_gflops_useful_ort']:.1f}" if "encoder_gflops_useful_ort" in res else "")
+          + (f", spconv {res['encoder_gflops_useful_spconv']:.1f}" if "encoder_gflops_useful_spconv" in res else "")
+          + f"; fp32 matmul 2048^3 {run['matmul_gflops']:.1f}")
     for k in ("ort_voxel_coords_equal", "ort_voxel_feats_max_err", "ort_bev_max_err",
               "spconv_same_voxel_set", "spconv_bev_max_err", "bev_abs_max", "onnx_export_s"):
         if k in res:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from admap.voxelize import Voxelization, grid_size, hard_voxelize, voxel_mean
+from admap.voxelize import Voxelization, grid_size, hard_voxelize, hard_voxelize_mean, voxel_mean
 
 RANGE = [-15.0, -30.0, -5.0, 15.0, 30.0, 3.0]
 VOXEL = [0.15, 0.15, 0.2]
@@ -143,3 +143,26 @@ def test_module_picks_cap_by_mode_and_mean():
 def test_rejects_bad_shape():
     with pytest.raises(ValueError, match="points"):
         hard_voxelize(torch.zeros(10, 2), VOXEL, RANGE, 10, 100)
+
+
+@pytest.mark.parametrize("seed,max_points,max_voxels", [(6, 10, 120000), (7, 3, 120000), (8, 10, 50), (9, 1, 7)])
+def test_fused_means_match_loop_reference(seed, max_points, max_voxels):
+    """The eager fused path (no padded voxels) against the per-point loop: same coords and
+    counts, means within float32 rounding; clouds with duplicates, points over the point
+    cap, voxels over the voxel cap, points out of range and non-finite points."""
+    pts = clustered_cloud(seed)
+    pts[::97, 3] = np.nan
+    pts[5::89, 0] = np.inf
+    voxels, coors, counts = loop_voxelize(pts, VOXEL, RANGE, max_points, max_voxels)
+    means, got_coors, got_counts = hard_voxelize_mean(torch.from_numpy(pts), VOXEL, RANGE,
+                                                      max_points, max_voxels)
+    np.testing.assert_array_equal(got_coors.numpy(), coors)
+    np.testing.assert_array_equal(got_counts.numpy(), counts)
+    assert (counts == max_points).any() and len(coors) <= max_voxels
+    ref = voxels.sum(1) / np.maximum(counts, 1)[:, None]
+    np.testing.assert_allclose(means.numpy(), ref, rtol=1e-6, atol=1e-6)
+
+
+def test_fused_means_empty_cloud():
+    means, coors, counts = hard_voxelize_mean(torch.zeros(0, 5), VOXEL, RANGE, 10, 100)
+    assert means.shape == (0, 5) and coors.shape == (0, 3) and counts.shape == (0,)
