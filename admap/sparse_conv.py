@@ -99,7 +99,7 @@ class SparseTensor:
         """(B, C, D0, D1, D2) dense tensor, zeros at inactive cells."""
         c = self.features.shape[1]
         rows = torch.cat([self.features, self.features.new_zeros(1, c)])
-        out = rows[self.lookup().long()].reshape(self.batch_size, *self.spatial_shape, c)
+        out = rows.index_select(0, self.lookup().long()).reshape(self.batch_size, *self.spatial_shape, c)
         return out.permute(0, 4, 1, 2, 3)
 
 
@@ -132,7 +132,8 @@ def tap_rules(out_coords: Tensor, source: SparseTensor, kernel: Int3, stride: In
     if dtype == torch.int32 and lookup.dtype == torch.int32:
         index = (index.to(torch.int32)[:, None] + taps.to(torch.int32)[None, :]).reshape(-1)
         return lookup.index_select(0, index).reshape(-1, taps.numel())
-    return lookup[index[:, None] + taps[None, :]].to(dtype)
+    index = (index[:, None] + taps[None, :]).reshape(-1)
+    return lookup.index_select(0, index).reshape(-1, taps.numel()).to(dtype)
 
 
 def plane_major_weight(weight: Tensor) -> Tensor:
@@ -141,6 +142,20 @@ def plane_major_weight(weight: Tensor) -> Tensor:
 
 
 PLAN_MIN_ROWS = 256
+
+
+def plane_span_group(rules: Tensor, num_inputs: int, planes: int) -> Tensor:
+    """(M,) group ``first * planes + last`` of each row of a plane-major rule table: the
+    first and last kernel plane (along k2) holding an active input; (planes - 1, planes - 1)
+    for a row with none."""
+    m, k = rules.shape
+    present = rules.reshape(m, planes, k // planes).amin(2) < num_inputs
+    first = torch.full_like(present[:, 0], planes - 1, dtype=torch.long)
+    last = torch.zeros_like(first)
+    for p in range(planes):
+        first = torch.where(present[:, planes - 1 - p], planes - 1 - p, first)
+        last = torch.where(present[:, p], p, last)
+    return first * planes + torch.maximum(first, last)
 
 
 class TapPlan:
@@ -159,13 +174,7 @@ class TapPlan:
         m, k = rules.shape
         min_rows = PLAN_MIN_ROWS if min_rows is None else min_rows
         per_plane = k // planes
-        present = rules.reshape(m, planes, per_plane).amin(2) < num_inputs
-        first = torch.full((m,), planes - 1, dtype=torch.long, device=rules.device)
-        last = torch.zeros_like(first)
-        for p in range(planes):
-            first = torch.where(present[:, planes - 1 - p], planes - 1 - p, first)
-            last = torch.where(present[:, p], p, last)
-        group = first * planes + torch.maximum(first, last)
+        group = plane_span_group(rules, num_inputs, planes)
         counts = torch.bincount(group, minlength=planes * planes)
         small = (counts < min_rows) & (counts > 0)
         if bool(small.any()):
@@ -250,6 +259,54 @@ def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
     parts = [rows.index_select(0, rules[i:i + step].reshape(-1)).reshape(-1, k * cin) @ w
              for i in range(0, m, step)]
     return torch.cat(parts)
+
+
+def span_groups(rules: Tensor, num_inputs: int, planes: int) -> tuple[list, Tensor | None]:
+    """The ``TapPlan`` grouping written for traced graphs: every (first, last) plane span is
+    a group (possibly empty, no merging), as ``(rows, tap0, tap1, rules)`` with the rows
+    from ``NonZero``; returns the groups and the inverse of their concatenated row order.
+    One plane gives a single full group and no inverse."""
+    m, k = rules.shape
+    if planes == 1:
+        return [(None, 0, k, rules)], None
+    per_plane = k // planes
+    group = plane_span_group(rules, num_inputs, planes)
+    groups, order = [], []
+    for f in range(planes):
+        for last_plane in range(f, planes):
+            rows = torch.nonzero(group == f * planes + last_plane)[:, 0]
+            lo, hi = f * per_plane, (last_plane + 1) * per_plane
+            groups.append((rows, lo, hi, rules.index_select(0, rows)[:, lo:hi]))
+            order.append(rows)
+    order = torch.cat(order)
+    inverse = torch.zeros_like(order).scatter(0, order, torch.ones_like(order).cumsum(0) - 1)
+    return groups, inverse
+
+
+def grouped_matmul(features: Tensor, groups: list, inverse: Tensor | None, weight: Tensor,
+                   bias: Tensor | None = None, residual: Tensor | None = None,
+                   relu: bool = False) -> Tensor:
+    """``relu(gather_matmul(...) + bias + residual)`` over ``span_groups``: one gather + GEMM
+    per plane span, with bias (and ReLU when there is no residual) applied per group, where
+    ONNX Runtime fuses them into the GEMM."""
+    k, cin, cout = weight.shape
+    table = torch.cat([features, features.new_zeros(1, cin)])
+    outs = []
+    for _, lo, hi, rules in groups:
+        kc = (hi - lo) * cin
+        block = table.index_select(0, rules.reshape(-1)).reshape(rules.shape[0], kc)
+        y = block @ weight[lo:hi].reshape(kc, cout)
+        if bias is not None:
+            y = y + bias
+        outs.append(torch.relu(y) if relu and residual is None else y)
+    out = torch.cat(outs) if len(outs) > 1 else outs[0]
+    if inverse is not None:
+        out = out.index_select(0, inverse)
+    if residual is not None:
+        out = out + residual
+        if relu:
+            out = torch.relu(out)
+    return out
 
 
 def _onednn_linear():
@@ -405,14 +462,12 @@ class _SparseConvNd(SparseModule):
             out_coords, out_shape = strided_output_coords(x, *geom)
             rules, cache = tap_rules(out_coords, x, *geom, dtype=dtype), None
         if planned:
-            plan_key = ("plan",) + geom
-            plan = x.cache.get(plan_key) if self.subm else None
-            if plan is None:
-                plan = TapPlan(rules, x.features.shape[0], self.kernel_size[2])
-                if self.subm:
-                    x.cache[plan_key] = plan
+            plan = self._plan(x, ("plan",) + geom, TapPlan, rules)
             feats = planned_matmul(x.features, plan, w, bias, residual, relu,
                                    self._packed_weights(scale))
+        elif exporting():
+            plan = self._plan(x, ("span_groups",) + geom, span_groups, rules)
+            feats = grouped_matmul(x.features, *plan, w, bias, residual, relu)
         else:
             feats = gather_matmul(x.features, rules, w)
             if bias is not None:
@@ -422,6 +477,16 @@ class _SparseConvNd(SparseModule):
             if relu:
                 feats = torch.relu(feats)
         return SparseTensor(feats, out_coords, out_shape, x.batch_size, cache)
+
+    def _plan(self, x: SparseTensor, key: tuple, build, rules: Tensor):
+        """``build(rules, M_in, planes)``, shared through the cache by the submanifold convs
+        of one set of sites."""
+        plan = x.cache.get(key) if self.subm else None
+        if plan is None:
+            plan = build(rules, x.features.shape[0], self.kernel_size[2])
+            if self.subm:
+                x.cache[key] = plan
+        return plan
 
     def _packed_weights(self, scale: Tensor | None) -> dict:
         """Cache of oneDNN-packed weights for eager inference, valid while the weight and the

@@ -68,9 +68,10 @@ class SparseBatchNorm(nn.BatchNorm1d):
 
     def folded(self) -> tuple[Tensor, Tensor] | None:
         """``(scale, shift)`` to fold into the preceding conv's weight columns: only in eval
-        mode (running statistics) and in eager mode (traced graphs keep the separate affine
-        map); None otherwise, so training stays exact."""
-        if self.training or not self.track_running_stats or exporting():
+        mode (running statistics); None otherwise, so training stays exact. Exported graphs
+        fold too: the scaled weight depends on initializers only, so ONNX Runtime computes it
+        once when the session is created."""
+        if self.training or not self.track_running_stats:
             return None
         return self.affine_params()
 

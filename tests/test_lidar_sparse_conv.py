@@ -236,3 +236,27 @@ def test_packed_weights_follow_weight_updates(monkeypatch):
         conv.weight.mul_(2)
         second = conv(SparseTensor(feats, coords, SHAPE, 2)).features
     torch.testing.assert_close(second, 2 * first, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("cls,kw", CASES)
+def test_export_span_groups_match_gather(cls, kw):
+    """The traced-graph grouping (every plane span a group, NonZero rows, inverse gather)
+    equals the single padded block, with bias, residual and ReLU."""
+    coords, feats = random_sites(2, n=300)
+    conv = cls(3, 4, **kw)
+    x = SparseTensor(feats, coords, SHAPE, 2)
+    geom = conv._geometry()
+    out = coords if conv.subm else sc.strided_output_coords(x, *geom)[0]
+    rules = sc.tap_rules(out, x, *geom)
+    w = sc.plane_major_weight(conv.weight.detach())
+    bias, residual = torch.randn(4), torch.randn(len(out), 4)
+    groups, inverse = sc.span_groups(rules, len(feats), conv.kernel_size[2])
+    if conv.kernel_size[2] == 3:
+        assert len(groups) == 6 and inverse is not None
+        assert sorted(torch.cat([g[0] for g in groups]).tolist()) == list(range(len(out)))
+    ref = torch.relu(sc.gather_matmul(feats, rules, w) + bias + residual)
+    got = sc.grouped_matmul(feats, groups, inverse, w, bias, residual, relu=True)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    plain = sc.grouped_matmul(feats, groups, inverse, w, bias, relu=True)
+    torch.testing.assert_close(plain, torch.relu(sc.gather_matmul(feats, rules, w) + bias),
+                               rtol=1e-5, atol=1e-5)
