@@ -311,14 +311,20 @@ def grouped_matmul(features: Tensor, groups: list, inverse: Tensor | None, weigh
 
 def _onednn_linear():
     """oneDNN's fp32 linear with a fused ReLU (``torch.ops.mkldnn._linear_pointwise``) and
-    its weight pre-packing, or None where this PyTorch build lacks them."""
+    its weight pre-packing, or None where this PyTorch build lacks them or they do not
+    reproduce a small matmul (then MKL's GEMM is used everywhere)."""
     try:
-        if torch.backends.mkldnn.is_available():
-            return (torch.ops.mkldnn._linear_pointwise.default,
-                    torch.ops.mkldnn._reorder_linear_weight.default)
-    except (AttributeError, RuntimeError):
-        pass
-    return None
+        if not torch.backends.mkldnn.is_available():
+            return None
+        linear = torch.ops.mkldnn._linear_pointwise.default
+        pack = torch.ops.mkldnn._reorder_linear_weight.default
+        a, w = torch.linspace(-1, 1, 24).reshape(3, 8), torch.linspace(1, -1, 16).reshape(2, 8)
+        got = linear(a, pack(w, 3), torch.zeros(2), "relu", [None], "")
+        if not torch.allclose(got, torch.relu(a @ w.t()), rtol=1e-5, atol=1e-6):
+            return None
+        return linear, pack
+    except (AttributeError, RuntimeError, TypeError):
+        return None
 
 
 ONEDNN_LINEAR = _onednn_linear()
