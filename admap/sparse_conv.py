@@ -14,15 +14,18 @@ Both run as *gather -> matmul*: a dense lookup grid of site indices (with an emp
 border, so taps need no bounds test) gives, for every output site, the (M_out, K) table of
 input rows (absent taps point to an appended zero row); the gathered (M_out, K * Cin) block
 is multiplied by the weight reshaped to (K * Cin, Cout). Taps are listed plane by plane
-along the last kernel axis (z for this encoder). There is no scatter-add: the only scatters
-write unique indices (lookup grids) or the same value at repeated indices (output
-occupancy), so results are exact and deterministic in PyTorch and after ONNX export, and
-site counts stay data dependent (``NonZero``) without any branch on tensor values.
+along the last kernel axis (z for this encoder). Strided output sites are the lookup's
+occupancy OR-reduced over the taps with strided slices. There is no scatter-add: the only
+scatters write unique indices (lookup grids, inverse permutations), so results are exact
+and deterministic in PyTorch and after ONNX export, and site counts stay data dependent
+(``NonZero``) without any branch on tensor values.
 
-Inference in eager mode groups the output sites by the span of kernel planes that hold an
-active input (``TapPlan``): a site on top of a surface has nothing above it, so its group
-gathers and multiplies only the planes at and below it. That skips about a third of the
-padded work on lidar scans, and the blocks are gathered into one reused buffer.
+Output sites are grouped by the span of kernel planes that hold an active input: a site on
+top of a surface has nothing above it, so its group gathers and multiplies only the planes
+at and below it, which skips about a third of the padded work on lidar scans. Eager
+inference does it with a ``TapPlan`` (blocks gathered into one reused buffer, fused
+epilogue, see ``planned_matmul``), exported graphs with ``span_groups``; training keeps the
+single padded block.
 
 Weights keep the layout of the spconv copy vendored by mmdet3d: (k0, k1, k2, Cin, Cout).
 """
