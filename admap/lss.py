@@ -5,9 +5,11 @@ frustum features. Splat: frustum points (calibration-dependent geometry) are bin
 official rule ``long((p - (bx - dx/2)) / dx)`` (truncation toward zero), points outside the
 grid are dropped and features sharing a cell are summed. The sum is a static-shape
 ``index_put(accumulate=True)``: out-of-range points go to a dummy cell that is sliced off
-afterwards, so there is no boolean indexing and no branch on tensor values. Export with the
-dynamo exporter (``torch.onnx.export(..., dynamo=True)``, opset >= 18), which emits
-ScatterND(reduction='add'); the TorchScript exporter drops the reduction and is wrong.
+afterwards, so there is no boolean indexing and no branch on tensor values. Traced graphs
+use ``scatter_add`` instead, which the dynamo exporter (``torch.onnx.export(...,
+dynamo=True)``, opset >= 18) writes as ScatterElements(reduction='add'): onnxruntime runs
+ScatterND(reduction='add') in parallel and loses updates to cells shared by many points
+(cells off by up to 1.0 in one run of a few), while its ScatterElements adds in order.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from torch import nn
 
 from .depthnet import DepthNet
 from .geometry import camera_vector, create_frustum, frustum_to_lidar, split_rt
+from .tracing import exporting
 
 __all__ = ["grid_params", "voxel_cells", "flat_cell_index", "scatter_cells", "bev_pool_sum",
            "LSSTransform"]
@@ -62,7 +65,11 @@ def scatter_cells(feats: torch.Tensor, index: torch.Tensor, grid: tuple[int, int
     nx, ny, nz = grid
     rows = b * nz * ny * nx
     out = feats.new_zeros(rows + 1, c)
-    out = out.index_put((index.reshape(-1),), feats.reshape(b * p, c), accumulate=True)
+    if exporting():
+        target = index.reshape(-1, 1).expand(b * p, c)
+        out = out.scatter_add(0, target, feats.reshape(b * p, c))
+    else:
+        out = out.index_put((index.reshape(-1),), feats.reshape(b * p, c), accumulate=True)
     return out[:rows].view(b, nz, ny, nx, c)
 
 

@@ -166,11 +166,18 @@ def test_lss_onnx_export_parity(tmp_path):
     scatters = [n for n in graph.node if n.op_type.startswith("Scatter")]
     assert scatters and all(
         any(a.name == "reduction" and a.s == b"add" for a in n.attribute) for n in scatters)
+    # ScatterND's add is run in parallel by onnxruntime and loses updates to shared cells
+    assert all(n.op_type == "ScatterElements" for n in scatters)
     assert not any(n.op_type in ("Inverse", "If", "Loop", "NonZero") for n in graph.node)
 
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 2
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     feed = {i.name: a.numpy() for i, a in zip(sess.get_inputs(), args)}
     outs = sess.run(None, feed)
+    for _ in range(5):
+        again = sess.run(None, feed)
+        assert all(np.array_equal(a, o) for a, o in zip(again, outs)), "onnxruntime results vary"
     errs = [float(np.abs(r.numpy() - o).max()) for r, o in zip(ref, outs)]
     print("onnx max abs err (bev, depth, mlp_input, geom, bev_pooled):", errs)
     assert max(errs) < 1e-4
