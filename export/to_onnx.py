@@ -331,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
                          "(~260k points); must differ from --trace-points")
     args = ap.parse_args(argv)
     if args.opset < 18:
-        print("error: --opset must be >= 18 (ScatterND with reduction needs it)", file=sys.stderr)
+        print("error: --opset must be >= 18 (scatter reductions and the dynamo exporter need it)", file=sys.stderr)
         return 2
     try:
         m = export_model(args.checkpoint, args.config, args.out, args.opset, args.init, args.seed,

@@ -165,9 +165,9 @@ def frame_dir(tmp_path_factory, frames) -> Path:
     return d
 
 
-# One inference thread: ONNX Runtime's multi-threaded ScatterND-add (LSS BEV pooling) sums in no
-# fixed order, and the random-weight tiny model's answers for different frames differ by less
-# than that noise, so the fusion server is made bit-reproducible and compared exactly.
+# One inference thread: the random-weight tiny model's answers for different frames differ by
+# less than multi-threaded float noise, so the fusion server runs on one thread and answers are
+# compared exactly.
 FUSION_LIMITS = dict(ADMAP_MAX_BODY_BYTES=12_000_000, ADMAP_MAX_POINTS=300_000, ADMAP_MAX_IMAGE_PIXELS=4_000_000,
                      ADMAP_MAX_QUEUE=8, ADMAP_BODY_TIMEOUT_S=3, ADMAP_WORKERS=2, ADMAP_THREADS=1)
 
@@ -219,9 +219,9 @@ POINT_ATOL = 1e-3
 
 
 def same_elements(got: list, want: list, score_atol: float = SCORE_ATOL, point_atol: float = POINT_ATOL) -> bool:
-    """Equal answers up to float noise (another backend, or ONNX Runtime on several threads,
-    whose ScatterND-add sums in no fixed order: ~1e-7 in scores, ~1e-5 m in points), where
-    near-tied elements may swap places: match each element to one of the same class."""
+    """Equal answers up to float noise (another backend or thread count: ~1e-7 in scores,
+    ~1e-5 m in points), where near-tied elements may swap places: match each element to one
+    of the same class."""
     if len(got) != len(want):
         return False
     free = list(range(len(got)))

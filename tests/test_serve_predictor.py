@@ -17,7 +17,7 @@ from serve.settings import Settings
 
 @pytest.fixture(scope="module")
 def predictor(fusion_model) -> Predictor:
-    # one thread: ONNX Runtime's parallel ScatterND-add is not bit-reproducible
+    # one thread: answers are compared bit for bit
     return Predictor(Settings(model_dir=str(fusion_model), threads=1).check())
 
 
