@@ -235,14 +235,10 @@ def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padd
 GATHER_BLOCK_ELEMENTS = 1 << 21
 
 
-GATHER_BLOCK_ROWS = (128, 1 << 30)
-
-
-def _blocks(rows: int, width: int) -> int:
-    """Rows per gathered block: the (rows, width) block stays in cache (about twice as fast
-    as one huge block)."""
-    lo, hi = GATHER_BLOCK_ROWS
-    return min(max(lo, GATHER_BLOCK_ELEMENTS // width), hi)
+def _blocks(width: int) -> int:
+    """Rows per gathered block of ``width`` elements a row: the block stays in cache (about
+    twice as fast as one huge block)."""
+    return max(128, GATHER_BLOCK_ELEMENTS // width)
 
 
 def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
@@ -256,7 +252,7 @@ def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
     rows = torch.cat([features, features.new_zeros(1, cin)])
     w = weight.reshape(k * cin, cout)
     m = rules.shape[0]
-    step = _blocks(m, k * cin)
+    step = _blocks(k * cin)
     if exporting() or m <= step:
         return rows.index_select(0, rules.reshape(-1)).reshape(m, k * cin) @ w
     parts = [rows.index_select(0, rules[i:i + step].reshape(-1)).reshape(-1, k * cin) @ w
@@ -370,14 +366,14 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
     table = _zero_padded(features)
     store = _padded_empty(features, plan.rows, cout)
     out = store[:plan.rows]
-    sizes = [min(b - a, _blocks(b - a, (hi - lo) * cin)) * (hi - lo) for a, b, lo, hi, _ in plan.groups]
+    sizes = [min(b - a, _blocks((hi - lo) * cin)) * (hi - lo) for a, b, lo, hi, _ in plan.groups]
     buf = features.new_empty(max(sizes, default=0), cin)
     zero = features.new_zeros(cout) if bias is None else bias
     for a, b, lo, hi, rules in plan.groups:
         kc = (hi - lo) * cin
         w = weight[lo:hi].reshape(kc, cout)
         onednn = ONEDNN_LINEAR is not None and cout >= ONEDNN_MIN_CHANNELS and b - a >= ONEDNN_MIN_ROWS
-        step = _blocks(b - a, kc)
+        step = _blocks(kc)
         if onednn:
             linear, pack = ONEDNN_LINEAR
             wp = None if packed is None else packed.get((lo, hi))
