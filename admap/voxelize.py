@@ -68,10 +68,8 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
         voxels (M, max_num_points, C) zero padded, coors (M, 3) int64 (x, y, z),
         num_points (M,) int64; M = min(occupied voxels, max_voxels).
     """
-    if points.dim() != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
-    points = points.float()
-    if not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24:
+    points, eager = _prepare(points, voxel_size, point_cloud_range)
+    if eager:
         return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points, max_voxels)
     gx, gy, gz = grid_size(point_cloud_range, voxel_size)
     cell, keep = point_cells(points, point_cloud_range, voxel_size)
@@ -190,14 +188,22 @@ def hard_voxelize_mean(points: Tensor, voxel_size: Sequence[float],
                        max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
     """Voxel means (M, C), coords (M, 3) and point counts (M,): ``hard_voxelize`` followed
     by ``voxel_mean``, fused in eager mode (no padded voxels are built)."""
-    if points.dim() != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
-    points = points.float()
-    if not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24:
+    points, eager = _prepare(points, voxel_size, point_cloud_range)
+    if eager:
         return _voxel_means_eager(points, voxel_size, point_cloud_range, max_num_points, max_voxels)
     voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range,
                                               max_num_points, max_voxels)
     return voxel_mean(voxels, num_points), coors, num_points
+
+
+def _prepare(points: Tensor, voxel_size: Sequence[float],
+             point_cloud_range: Sequence[float]) -> tuple[Tensor, bool]:
+    """Checked float32 points, and whether the eager fast path applies (not tracing, and
+    linear keys exact in float32)."""
+    if points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
+    eager = not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
+    return points.float(), eager
 
 
 def _key_coords(key: Tensor, gy: int, gz: int) -> Tensor:
