@@ -27,8 +27,10 @@ class LidarBranch(nn.Module):
         self.backbone = SparseEncoder(**backbone)
 
     def voxel_features(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,)."""
-        means, coors, num_points = self.voxelize.means(points)
+        """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,), in (x, y, z)
+        grid order: the kept voxels are the official ones, listed in the order the encoder
+        works in (its output does not depend on the order)."""
+        means, coors, num_points = self.voxelize.means(points, order="grid")
         coords = torch.cat([torch.zeros_like(coors[:, :1]), coors], dim=1)
         return means, coords, num_points
 

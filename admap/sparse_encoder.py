@@ -189,13 +189,16 @@ class SparseEncoder(nn.Module):
         """Run all sparse layers; ``coors`` (M, 4) are [b, x, y, z].
 
         Eager mode first sorts the sites in grid order (the order every strided conv
-        produces), so that neighbouring sites, and the rows each block gathers, lie close
+        produces, and the voxelizer's ``order="grid"``; sites already in it are left as
+        they are), so that neighbouring sites, and the rows each block gathers, lie close
         in memory; the dense output does not depend on the order.
         """
         coors = coors.long()
         if SORT_INPUT_SITES and not exporting() and coors.shape[0] > 1:
-            order = torch.argsort(linear_index(coors, self.sparse_shape))
-            voxel_features, coors = voxel_features.index_select(0, order), coors.index_select(0, order)
+            cells = linear_index(coors, self.sparse_shape)
+            if not bool((cells[1:] > cells[:-1]).all()):
+                order = torch.argsort(cells)
+                voxel_features, coors = voxel_features.index_select(0, order), coors.index_select(0, order)
         x = SparseTensor(voxel_features, coors, self.sparse_shape, batch_size)
         x = self.conv_input(x)
         x = self.encoder_layers(x)

@@ -12,12 +12,15 @@ Rules (identical to the official CUDA kernel and the intended CPU kernel):
 * voxels are numbered by the first point that lands in them (input order), only the first
   ``max_voxels`` voxels are kept, and a kept voxel keeps its first ``max_num_points``
   points in input order; the remaining slots are zero;
-* coordinates are returned as (x, y, z) voxel indices.
+* coordinates are returned as (x, y, z) voxel indices; voxels come in first-appearance
+  order (the official output) or, with ``order="grid"``, the same voxels in (x, y, z) grid
+  order, the site order the sparse encoder works in.
 
 The implementation is one stable sort of the linear voxel keys followed by cumsums and
 gathers: no Python loop over points or voxels, no scatter with duplicate indices, no
 branch on tensor values, so it exports into one ONNX graph whose voxel count is data
-dependent (``NonZero``).
+dependent (``NonZero``). Eager mode takes a shorter path with the same rules (see
+``_SortedVoxels``).
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .tracing import exporting
@@ -59,25 +63,27 @@ def point_cells(points: Tensor, point_cloud_range: Sequence[float],
 
 def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
                   point_cloud_range: Sequence[float], max_num_points: int,
-                  max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
+                  max_voxels: int, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
     """Group points into voxels with the official first-appearance rules.
 
     Args:
         points: (N, C) float32, the first three channels are x, y, z.
+        order: ``"appearance"`` (official) or ``"grid"``: the same voxels sorted by (x, y, z).
     Returns:
         voxels (M, max_num_points, C) zero padded, coors (M, 3) int64 (x, y, z),
         num_points (M,) int64; M = min(occupied voxels, max_voxels).
     """
-    points, eager = _prepare(points, voxel_size, point_cloud_range)
+    points, eager = _prepare(points, voxel_size, point_cloud_range, order)
     if eager:
-        return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points, max_voxels)
+        return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points,
+                                    max_voxels, order)
     gx, gy, gz = grid_size(point_cloud_range, voxel_size)
     cell, keep = point_cells(points, point_cloud_range, voxel_size)
 
     idx = torch.nonzero(keep)[:, 0]
     c = cell.index_select(0, idx).long()
     skey, spos = _stable_sort((c[:, 0] * gy + c[:, 1]) * gz + c[:, 2], gx * gy * gz)
-    order = idx.index_select(0, spos)
+    sorted_idx = idx.index_select(0, spos)
 
     is_start = skey != torch.cat([skey.new_full((1,), -1), skey])[:-1]
     is_end = torch.cat([is_start[1:], is_start.new_ones(1)])
@@ -87,14 +93,16 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     first = spos.index_select(0, starts)
     is_first = torch.zeros_like(spos, dtype=torch.bool).index_fill(0, first, 1)
     rank = (torch.cumsum(is_first, 0) - 1).index_select(0, first)
-    by_rank = torch.empty_like(starts).scatter(0, rank, _iota(starts))
-    kept = by_rank[:max_voxels]
+    if order == "grid":
+        kept = torch.nonzero(rank < max_voxels)[:, 0]
+    else:
+        kept = torch.empty_like(starts).scatter(0, rank, _iota(starts))[:max_voxels]
 
     kstart = starts.index_select(0, kept)
     num_points = torch.clamp(sizes.index_select(0, kept), max=max_num_points)
     slot = kstart[:, None] + torch.arange(max_num_points, device=points.device)
     used = slot < (kstart + num_points)[:, None]
-    src = order.index_select(0, slot.clamp(max=order.shape[0] - 1).reshape(-1)).reshape(slot.shape)
+    src = sorted_idx.index_select(0, slot.clamp(max=sorted_idx.shape[0] - 1).reshape(-1)).reshape(slot.shape)
     src = torch.where(used, src, torch.full_like(src, points.shape[0]))
     padded = torch.cat([points, points.new_zeros(1, points.shape[1])])
     voxels = padded.index_select(0, src.reshape(-1)).reshape(*src.shape, points.shape[1])
@@ -104,104 +112,132 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
 
 
 class _SortedVoxels:
-    """The eager front half of hard voxelization: kept points sorted by voxel key (ties in
-    input order) and the kept voxels in first-appearance order.
+    """The eager front half of hard voxelization: kept points sorted by voxel key, ties in
+    input order.
 
-    ``idx`` kept point indices, ``skey``/``spos`` sorted keys and their positions in ``idx``,
-    ``starts``/``sizes`` the runs of equal keys, ``kept`` the first ``max_voxels`` runs by
-    first appearance. Per-axis ops run on strided columns of the (N, C) points (no
-    transpose); the linear key is formed in float32 (exact: cells and key are integers
-    below 2**24), finiteness of each feature channel is ``f - f == 0``, and keys are int32
-    for the stable sort.
+    ``skey`` the sorted int32 keys, ``src`` the point index of each sorted point,
+    ``starts``/``sizes`` the runs of equal keys (one per occupied voxel, in grid order).
     """
 
     def __init__(self, points: Tensor, voxel_size: Sequence[float],
-                 point_cloud_range: Sequence[float], max_voxels: int):
+                 point_cloud_range: Sequence[float]):
         dims = grid_size(point_cloud_range, voxel_size)
         self.gy, self.gz = dims[1], dims[2]
-        vs = np.asarray(voxel_size, dtype=np.float32)
-        lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
-        key = keep = None
-        for axis in range(3):
-            cell = points[:, axis].sub(float(lo[axis])).div_(float(vs[axis])).floor_()
-            ok = (cell >= 0) & (cell < dims[axis])
-            keep = ok if keep is None else keep.logical_and_(ok)
-            key = cell if key is None else key.mul_(dims[axis]).add_(cell)
-        for axis in range(3, points.shape[1]):
-            f = points[:, axis]
-            keep.logical_and_(f.sub(f) == 0)
-        self.idx = torch.nonzero(keep)[:, 0]
-        self.skey, self.spos = torch.sort(key.index_select(0, self.idx).to(torch.int32), stable=True)
+        self.num_points = points.shape[0]
+        key, keep = _eager_keys(points, dims, voxel_size, point_cloud_range)
+        idx = torch.nonzero(keep)[:, 0]
+        self.skey, spos = torch.sort(key.index_select(0, idx).to(torch.int32), stable=True)
+        self.src = idx.index_select(0, spos)
         k = self.skey.shape[0]
-        self.is_start = torch.ones(k, dtype=torch.bool, device=points.device)
-        torch.ne(self.skey[1:], self.skey[:-1], out=self.is_start[1:])
-        self.starts = torch.nonzero(self.is_start)[:, 0]
+        is_start = torch.ones(k, dtype=torch.bool, device=points.device)
+        torch.ne(self.skey[1:], self.skey[:-1], out=is_start[1:])
+        self.starts = torch.nonzero(is_start)[:, 0]
         self.sizes = torch.diff(self.starts, append=self.starts.new_full((1,), k))
-        first = self.spos.index_select(0, self.starts)
-        voxel_at = torch.full((k,), -1, dtype=torch.long, device=points.device)
-        voxel_at.index_copy_(0, first, torch.arange(self.starts.shape[0], device=points.device))
-        self.kept = voxel_at[voxel_at >= 0][:max_voxels]
 
-    def coords(self) -> Tensor:
-        """(M, 3) int64 (x, y, z) of the kept voxels."""
-        return _key_coords(self.skey.index_select(0, self.starts.index_select(0, self.kept)),
-                           self.gy, self.gz).long()
+    def kept_runs(self, max_voxels: int, order: str) -> Tensor | None:
+        """Runs of the first ``max_voxels`` voxels by first appearance, in ``order``; None
+        when that is every run in grid order. The appearance rank of a run is the number of
+        runs whose first point comes earlier in the input."""
+        m = self.starts.shape[0]
+        if order == "grid" and m <= max_voxels:
+            return None
+        first = self.src.index_select(0, self.starts)
+        seen = torch.zeros(self.num_points, dtype=torch.bool, device=first.device).index_fill_(0, first, True)
+        rank = (torch.cumsum(seen, 0) - 1).index_select(0, first)
+        if order == "grid":
+            return torch.nonzero(rank < max_voxels)[:, 0]
+        return torch.empty_like(rank).scatter_(0, rank, torch.arange(m, device=rank.device))[:max_voxels]
+
+    def coords(self, runs: Tensor | None) -> Tensor:
+        """(M, 3) int64 (x, y, z) of the given runs (all when None)."""
+        starts = self.starts if runs is None else self.starts.index_select(0, runs)
+        return _key_coords(self.skey.index_select(0, starts), self.gy, self.gz).long()
+
+
+def _eager_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float],
+                point_cloud_range: Sequence[float]) -> tuple[Tensor, Tensor]:
+    """Float32 linear keys ``(x * gy + y) * gz + z`` of the points' cells and the mask of
+    kept points, in few passes over strided columns (no transpose).
+
+    The cells are the official ``floor((p - min) / size)`` in float32; the keys are exact
+    (integers below 2**24). A point's error term sums ``(c - clamp(c, 0, d - 1))**2`` over
+    the axes, 0 exactly when every cell is inside the grid, and ``0 * f`` over the feature
+    channels, NaN for a NaN or infinite feature: it is kept when the error is 0 (NaN and inf
+    cells make it NaN or inf too).
+    """
+    vs = np.asarray(voxel_size, dtype=np.float32)
+    lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
+    key = err = None
+    for axis in range(3):
+        cell = points[:, axis].sub(float(lo[axis])).div_(float(vs[axis])).floor_()
+        off = cell.clamp(0, dims[axis] - 1).sub_(cell)
+        err = off.mul_(off) if err is None else err.addcmul_(off, off)
+        key = cell if key is None else torch.add(cell, key, alpha=dims[axis], out=key)
+    for axis in range(3, points.shape[1]):
+        err.add_(points[:, axis], alpha=0)
+    return key, err == 0
 
 
 def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
                          point_cloud_range: Sequence[float], max_num_points: int,
-                         max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
+                         max_voxels: int, order: str) -> tuple[Tensor, Tensor, Tensor]:
     """``hard_voxelize`` in eager mode: the same float32 cells and rules in fewer, faster
     passes (``_SortedVoxels``); the voxel slots are filled by one gather + ``index_copy_``
     of the used slots only."""
-    sv = _SortedVoxels(points, voxel_size, point_cloud_range, max_voxels)
-    m, c, dev = sv.kept.shape[0], points.shape[1], points.device
-    kstart = sv.starts.index_select(0, sv.kept)
-    num_points = torch.clamp(sv.sizes.index_select(0, sv.kept), max=max_num_points)
+    sv = _SortedVoxels(points, voxel_size, point_cloud_range)
+    runs = sv.kept_runs(max_voxels, order)
+    kstart, sizes = (sv.starts, sv.sizes) if runs is None else \
+        (sv.starts.index_select(0, runs), sv.sizes.index_select(0, runs))
+    m, c, dev = kstart.shape[0], points.shape[1], points.device
+    num_points = torch.clamp(sizes, max=max_num_points)
     used = (torch.arange(max_num_points, device=dev) < num_points[:, None]).reshape(-1)
     slots = torch.nonzero(used)[:, 0]
-    src = sv.idx.index_select(0, sv.spos.index_select(0, _slot_to_sorted(slots, kstart, max_num_points)))
+    src = sv.src.index_select(0, _slot_to_sorted(slots, kstart, max_num_points))
     voxels = points.new_zeros(m * max_num_points, c)
     voxels.index_copy_(0, slots, points.index_select(0, src))
-    return voxels.reshape(m, max_num_points, c), sv.coords(), num_points
+    return voxels.reshape(m, max_num_points, c), sv.coords(runs), num_points
 
 
 def _voxel_means_eager(points: Tensor, voxel_size: Sequence[float],
                        point_cloud_range: Sequence[float], max_num_points: int,
-                       max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
-    """``hard_voxelize`` + ``voxel_mean`` in eager mode without the padded voxels: the
-    first ``max_num_points`` sorted points of every run are summed by one ``index_add_``
-    (serial over the sorted points, so deterministic)."""
-    sv = _SortedVoxels(points, voxel_size, point_cloud_range, max_voxels)
-    run = torch.cumsum(sv.is_start, 0) - 1
-    rank = torch.arange(run.shape[0], device=points.device) - sv.starts.index_select(0, run)
-    sorted_points = points.index_select(0, sv.idx.index_select(0, sv.spos))
-    sorted_points.mul_((rank < max_num_points).to(points.dtype)[:, None])
-    sums = points.new_zeros(sv.starts.shape[0], points.shape[1]).index_add_(0, run, sorted_points)
-    num_points = torch.clamp(sv.sizes.index_select(0, sv.kept), max=max_num_points)
-    means = sums.index_select(0, sv.kept) / num_points.to(points.dtype).clamp(min=1)[:, None]
-    return means, sv.coords(), num_points
+                       max_voxels: int, order: str) -> tuple[Tensor, Tensor, Tensor]:
+    """``hard_voxelize`` + ``voxel_mean`` in eager mode without the padded voxels: one
+    ``embedding_bag`` gathers and sums the points of every voxel. Its bags alternate
+    between the first ``max_num_points`` sorted points of a run and the rest of the run
+    (summed, then dropped); each bag is summed in input order."""
+    sv = _SortedVoxels(points, voxel_size, point_cloud_range)
+    num_points = torch.clamp(sv.sizes, max=max_num_points)
+    bounds = torch.stack([sv.starts, sv.starts + num_points], 1).reshape(-1)
+    offsets = torch.cat([bounds, bounds.new_full((1,), sv.src.shape[0])])
+    sums = F.embedding_bag(sv.src, points, offsets, mode="sum", include_last_offset=True)[::2]
+    runs = sv.kept_runs(max_voxels, order)
+    if runs is not None:
+        sums, num_points = sums.index_select(0, runs), num_points.index_select(0, runs)
+    return sums / num_points.to(points.dtype)[:, None], sv.coords(runs), num_points
 
 
 def hard_voxelize_mean(points: Tensor, voxel_size: Sequence[float],
                        point_cloud_range: Sequence[float], max_num_points: int,
-                       max_voxels: int) -> tuple[Tensor, Tensor, Tensor]:
+                       max_voxels: int, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
     """Voxel means (M, C), coords (M, 3) and point counts (M,): ``hard_voxelize`` followed
     by ``voxel_mean``, fused in eager mode (no padded voxels are built)."""
-    points, eager = _prepare(points, voxel_size, point_cloud_range)
+    points, eager = _prepare(points, voxel_size, point_cloud_range, order)
     if eager:
-        return _voxel_means_eager(points, voxel_size, point_cloud_range, max_num_points, max_voxels)
+        return _voxel_means_eager(points, voxel_size, point_cloud_range, max_num_points,
+                                  max_voxels, order)
     voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range,
-                                              max_num_points, max_voxels)
+                                              max_num_points, max_voxels, order)
     return voxel_mean(voxels, num_points), coors, num_points
 
 
-def _prepare(points: Tensor, voxel_size: Sequence[float],
-             point_cloud_range: Sequence[float]) -> tuple[Tensor, bool]:
+def _prepare(points: Tensor, voxel_size: Sequence[float], point_cloud_range: Sequence[float],
+             order: str) -> tuple[Tensor, bool]:
     """Checked float32 points, and whether the eager fast path applies (not tracing, and
     linear keys exact in float32)."""
     if points.dim() != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
+    if order not in ("appearance", "grid"):
+        raise ValueError(f"order must be 'appearance' or 'grid', got {order!r}")
     eager = not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
     return points.float(), eager
 
@@ -271,10 +307,10 @@ class Voxelization(nn.Module):
         """The voxel cap of the current mode (train or test)."""
         return self.max_voxels[0] if self.training else self.max_voxels[1]
 
-    def means(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def means(self, points: Tensor, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
         """Voxel means (M, C), coords (M, 3) and counts (M,); see ``hard_voxelize_mean``."""
         return hard_voxelize_mean(points, self.voxel_size, self.point_cloud_range,
-                                  self.max_num_points, self.cap)
+                                  self.max_num_points, self.cap, order)
 
     def extra_repr(self) -> str:
         return (f"voxel_size={self.voxel_size}, point_cloud_range={self.point_cloud_range}, "

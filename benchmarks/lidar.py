@@ -13,14 +13,17 @@ the street cloud) by
 
 * ours, eager PyTorch (``LidarBranch.voxel_features``, i.e. voxel means, and the
   plane-span grouped encoder of ``admap.sparse_conv.planned_matmul``);
-* ours, exported to ONNX (dynamo exporter, one graph per stage; the encoder graph gathers
-  all K taps in one block) on onnxruntime CPU;
+* ours, exported to ONNX (dynamo exporter, one graph per stage; the encoder graph groups
+  output sites by plane span as eager does, without merging small groups) on onnxruntime CPU;
 * spconv 2.3.8 CPU (``PointToVoxel``, which returns the padded voxels without a mean, and
   ``SubMConv3d``/``SparseConv3d`` with the same weights, on our voxels), when importable.
 
-A large fp32 matmul is timed in the same run as a yardstick for the encoder's GFLOP/s
-(counted over the valid rule pairs, i.e. the useful work, over the plane-span taps that eager
-inference gathers, and over the padded K-tap gather of the exported graph).
+Each stage's backends run interleaved: every round calls each of them once, in a rotated
+order, so that a noisy machine's slow spells fall on all of them; ratios are given best over
+best and as the median of the per-round ratios. A large fp32 matmul runs among the encoder
+rounds as a yardstick for the encoder's GFLOP/s (counted over the valid rule pairs, i.e. the
+useful work, over the plane-span taps that eager inference gathers, and over the unmerged
+plane spans of the exported graph).
 
     python benchmarks/lidar.py [--threads 2] [--repeat 7] [--clouds street,cluttered] [--json OUT] [--no-onnx]
 """
@@ -42,7 +45,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from admap.lidar_branch import LidarBranch  # noqa: E402
-from admap.sparse_conv import SparseConv3d, SubMConv3d, TapPlan, strided_output_coords, tap_rules  # noqa: E402
+from admap.sparse_conv import (SparseConv3d, SubMConv3d, TapPlan, plane_span_group,  # noqa: E402
+                               strided_output_coords, tap_rules)
 from admap.sparse_encoder import SparseBasicBlock, SparseSequential  # noqa: E402
 
 VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
@@ -200,27 +204,43 @@ class PeakRSS:
         self.mib = None if self.base is None else (self._status("VmHWM") - self.base) / 2**20
 
 
-def timed(fn, repeat: int) -> tuple[dict, float, object]:
-    """Latency (ms: best and median of ``repeat`` calls after a warm-up), peak memory growth
-    (MiB) of one call, and the result.
+def measure(fns: dict, repeat: int) -> dict[str, dict]:
+    """Time the callables of one stage side by side: after a warm-up and one call measured
+    for peak memory growth (MiB) each, ``repeat`` rounds call every backend once, in an
+    order rotated from round to round, so that the machine's slow and fast spells fall on
+    all of them alike. Per backend: ``best`` and ``median`` latency (ms), ``mib``, the
+    per-round ``times`` and the result of the memory call (``out``).
 
     The memory call runs after the free heap is trimmed and with every allocation above
     64 KiB served by mmap (glibc), so the peak is not hidden by memory kept from earlier
     calls; the timed calls run with a 32 MiB threshold (heap reuse, what glibc converges to).
     """
-    out = fn()
-    del out
-    _mallopt(64 * 1024, trim=True)
-    with PeakRSS() as mem:
-        out = fn()
-    del out
+    res = {}
+    for name, fn in fns.items():
+        del_me = fn()
+        del del_me
+        _mallopt(64 * 1024, trim=True)
+        with PeakRSS() as mem:
+            out = fn()
+        res[name] = {"mib": mem.mib, "out": out, "times": []}
     _mallopt(32 * 1024 * 1024)
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    return {"best": min(times), "median": statistics.median(times)}, mem.mib, out
+    names = list(fns)
+    for r in range(repeat):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:
+            t = time.perf_counter()
+            fns[name]()
+            res[name]["times"].append((time.perf_counter() - t) * 1e3)
+    for r in res.values():
+        r["best"], r["median"] = min(r["times"]), statistics.median(r["times"])
+    return res
+
+
+def ratio(res: dict, a: str, b: str) -> dict:
+    """``a``'s time over ``b``'s: best over best, and the median of the per-round ratios
+    (each round ran both back to back)."""
+    per_round = [x / y for x, y in zip(res[a]["times"], res[b]["times"])]
+    return {"best": res[a]["best"] / res[b]["best"], "paired_median": statistics.median(per_round)}
 
 
 def _mallopt(mmap_threshold: int, trim: bool = False) -> None:
@@ -237,29 +257,33 @@ def _mallopt(mmap_threshold: int, trim: bool = False) -> None:
         pass
 
 
-def matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
+def matmul_fn(n: int = 2048):
+    """A large fp32 matmul and its FLOP count: the GEMM-rate yardstick, timed among the
+    encoder backends."""
     a, b = torch.randn(n, n), torch.randn(n, n)
-    ms, _, _ = timed(lambda: a @ b, repeat)
-    return 2 * n**3 / (ms["best"] * 1e-3) / 1e9
+    return (lambda: a @ b), 2.0 * n**3
 
 
 def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
-    """(useful, planned, padded) FLOPs of the encoder's convolutions on these voxels: useful
-    counts the taps that hit an active site, planned the taps that eager inference gathers
-    (``TapPlan`` plane spans), padded every tap of the (M_out, K) block of the exported
-    graph."""
-    useful, planned, padded = 0.0, 0.0, 0.0
+    """(useful, planned, exported) FLOPs of the encoder's convolutions on these voxels:
+    useful counts the taps that hit an active site, planned the taps that eager inference
+    gathers (``TapPlan`` plane spans, small groups merged into the full span), exported the
+    taps of the exported graph's unmerged plane spans (``span_groups``)."""
+    useful, planned, exported = 0.0, 0.0, 0.0
 
     def hook(mod, inp):
-        nonlocal useful, planned, padded
+        nonlocal useful, planned, exported
         x, geom = inp[0], mod._geometry()
         out = x.coords if mod.subm else strided_output_coords(x, *geom)[0]
         rules = tap_rules(out, x, *geom)
+        n, planes = x.features.shape[0], mod.kernel_size[2]
         per_tap = 2 * mod.in_channels * mod.out_channels
-        useful += per_tap * float((rules < x.features.shape[0]).sum())
-        plan = TapPlan(rules, x.features.shape[0], mod.kernel_size[2])
+        useful += per_tap * float((rules < n).sum())
+        plan = TapPlan(rules, n, planes)
         planned += per_tap * sum((b - a) * (hi - lo) for a, b, lo, hi, _ in plan.groups)
-        padded += per_tap * rules.numel()
+        group = plane_span_group(rules, n, planes)
+        span = group % planes - torch.div(group, planes, rounding_mode="floor") + 1
+        exported += per_tap * (rules.shape[1] // planes) * float(span.sum())
 
     hooks = [m.register_forward_pre_hook(hook) for m in backbone.modules()
              if isinstance(m, (SubMConv3d, SparseConv3d))]
@@ -267,7 +291,7 @@ def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
         backbone(feats, coords, 1)
     for h in hooks:
         h.remove()
-    return useful, planned, padded
+    return useful, planned, exported
 
 
 def spconv_encoder(backbone):
@@ -371,45 +395,32 @@ def onnx_sessions(branch, points, feats, coords, threads, res) -> tuple:
     return vox, enc
 
 
-def run_onnx(sessions, points, feats, coords, bev, repeat, rows, res) -> None:
+def onnx_fns(sessions, points, feats, coords) -> tuple:
+    """(voxelize, encoder) callables on the onnxruntime sessions."""
     vox, enc = sessions
-    pts = points.numpy()
-    vname = vox.get_inputs()[0].name
-    ms, mib, (of, oc) = timed(lambda: vox.run(None, {vname: pts}), repeat)
-    rows["voxelize"].update(ours_ort_ms=ms, ours_ort_mib=mib)
-    res["ort_voxel_coords_equal"] = bool(np.array_equal(oc, coords.numpy()))
-    res["ort_voxel_feats_max_err"] = float(np.abs(of - feats.numpy()).max())
-    feed = dict(zip((i.name for i in enc.get_inputs()), (feats.numpy(), coords.numpy())))
-    ms, mib, (ob,) = timed(lambda: enc.run(None, feed), repeat)
-    rows["encoder"].update(ours_ort_ms=ms, ours_ort_mib=mib)
-    res["ort_bev_max_err"] = float(np.abs(ob - bev.numpy()).max())
+    vfeed = {vox.get_inputs()[0].name: points.numpy()}
+    efeed = dict(zip((i.name for i in enc.get_inputs()), (feats.numpy(), coords.numpy())))
+    return (lambda: vox.run(None, vfeed)), (lambda: enc.run(None, efeed))
 
 
-def run_spconv(branch, points, feats, coords, bev, repeat, rows, res) -> None:
+def spconv_fns(branch, points, feats, coords) -> tuple | str:
+    """(voxelize, encoder, version) callables of spconv on the same points and voxels, or
+    why spconv is not available."""
     try:
         import spconv
         from spconv.pytorch.utils import PointToVoxel
     except Exception as exc:  # noqa: BLE001 - any import failure skips the column
-        res["spconv"] = f"not importable ({type(exc).__name__}: {exc})"
-        print(f"spconv column skipped: {res['spconv']}")
-        return
-    res["spconv"] = spconv.__version__
+        return f"not importable ({type(exc).__name__}: {exc})"
     p2v = PointToVoxel(vsize_xyz=VOXELIZE["voxel_size"], coors_range_xyz=VOXELIZE["point_cloud_range"],
                        num_point_features=points.shape[1], max_num_voxels=VOXELIZE["max_voxels"][1],
                        max_num_points_per_voxel=VOXELIZE["max_num_points"])
-    ms, mib, (_, sp_coords, _) = timed(lambda: p2v(points), repeat)
-    rows["voxelize"].update(spconv_ms=ms, spconv_mib=mib)
-    ours = {tuple(r) for r in coords[:, 1:].tolist()}
-    res["spconv_same_voxel_set"] = ours == {tuple(r) for r in sp_coords.flip(1).tolist()}
     run = spconv_encoder(branch.backbone)
-    with torch.no_grad():
-        ms, mib, sbev = timed(lambda: run(feats, coords), repeat)
-    rows["encoder"].update(spconv_ms=ms, spconv_mib=mib)
-    res["spconv_bev_max_err"] = float((sbev - bev).abs().max())
-    for r in rows.values():
-        r["ratio_torch_vs_spconv"] = r["ours_torch_ms"]["best"] / r["spconv_ms"]["best"]
-        if "ours_ort_ms" in r:
-            r["ratio_ort_vs_spconv"] = r["ours_ort_ms"]["best"] / r["spconv_ms"]["best"]
+
+    def encode():
+        with torch.no_grad():
+            return run(feats, coords)
+
+    return (lambda: p2v(points)), encode, spconv.__version__
 
 
 def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> tuple[dict, tuple]:
@@ -419,29 +430,59 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
     lo, hi = np.array(VOXELIZE["point_cloud_range"][:3]), np.array(VOXELIZE["point_cloud_range"][3:])
     res: dict = {"points": len(cloud),
                  "points_in_range": int(((cloud[:, :3] >= lo) & (cloud[:, :3] < hi)).all(1).sum())}
-    rows: dict[str, dict] = {}
     with torch.no_grad():
-        ms, mib, (feats, coords) = timed(lambda: branch.voxel_features(points)[:2], args.repeat)
-        rows["voxelize"] = {"ours_torch_ms": ms, "ours_torch_mib": mib}
-        ms, mib, bev = timed(lambda: branch.backbone(feats, coords, 1), args.repeat)
-        rows["encoder"] = {"ours_torch_ms": ms, "ours_torch_mib": mib}
-    res["voxels"] = int(feats.shape[0])
-    res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == VOXELIZE["max_num_points"]).sum())
-    useful, planned, padded = encoder_flops(branch.backbone, feats, coords)
-    res["encoder_gflop_useful"] = useful / 1e9
-    res["encoder_gflop_planned"], res["encoder_gflop_padded"] = planned / 1e9, padded / 1e9
-    best = rows["encoder"]["ours_torch_ms"]["best"]
-    res["encoder_gflops_useful_torch"] = useful / (best * 1e6)
-    res["encoder_gflops_planned_torch"] = planned / (best * 1e6)
+        feats, coords = branch.voxel_features(points)[:2]
+
+    def encode():
+        with torch.no_grad():
+            return branch.backbone(feats, coords, 1)
+
+    vox_fns = {"ours_torch": lambda: branch.voxel_features(points)[:2]}
+    enc_fns = {"ours_torch": encode}
     if not args.no_onnx:
         if sessions is None:
             sessions = onnx_sessions(branch, points, feats, coords, args.threads, res)
-        run_onnx(sessions, points, feats, coords, bev, args.repeat, rows, res)
-    run_spconv(branch, points, feats, coords, bev, args.repeat, rows, res)
-    if "ours_ort_ms" in rows["encoder"]:
-        res["encoder_gflops_useful_ort"] = useful / (rows["encoder"]["ours_ort_ms"]["best"] * 1e6)
-    if "spconv_ms" in rows["encoder"]:
-        res["encoder_gflops_useful_spconv"] = useful / (rows["encoder"]["spconv_ms"]["best"] * 1e6)
+        vox_fns["ours_ort"], enc_fns["ours_ort"] = onnx_fns(sessions, points, feats, coords)
+    sp = spconv_fns(branch, points, feats, coords)
+    if isinstance(sp, str):
+        print(f"spconv column skipped: {sp}")
+        res["spconv"] = sp
+    else:
+        vox_fns["spconv"], enc_fns["spconv"], res["spconv"] = sp
+    matmul, matmul_flop = matmul_fn()
+    enc_fns["matmul"] = matmul
+    rows = {"voxelize": measure(vox_fns, args.repeat), "encoder": measure(enc_fns, args.repeat)}
+    matmul_row = rows["encoder"].pop("matmul")
+    res["matmul_gflops"] = matmul_flop / (matmul_row["best"] * 1e6)
+    bev = rows["encoder"]["ours_torch"]["out"]
+    res["voxels"] = int(feats.shape[0])
+    res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == VOXELIZE["max_num_points"]).sum())
+    if "ours_ort" in rows["voxelize"]:
+        of, oc = rows["voxelize"]["ours_ort"]["out"]
+        res["ort_voxel_coords_equal"] = bool(np.array_equal(oc, coords.numpy()))
+        res["ort_voxel_feats_max_err"] = float(np.abs(of - feats.numpy()).max()) if len(of) else 0.0
+        res["ort_bev_max_err"] = float(np.abs(rows["encoder"]["ours_ort"]["out"][0] - bev.numpy()).max())
+    if "spconv" in rows["voxelize"]:
+        sp_coords = rows["voxelize"]["spconv"]["out"][1]
+        ours = {tuple(r) for r in coords[:, 1:].tolist()}
+        res["spconv_same_voxel_set"] = ours == {tuple(r) for r in sp_coords.flip(1).tolist()}
+        res["spconv_bev_max_err"] = float((rows["encoder"]["spconv"]["out"] - bev).abs().max())
+        for stage in rows.values():
+            stage["ratio_torch_vs_spconv"] = ratio(stage, "ours_torch", "spconv")
+            if "ours_ort" in stage:
+                stage["ratio_ort_vs_spconv"] = ratio(stage, "ours_ort", "spconv")
+    for stage in rows.values():
+        for r in stage.values():
+            if isinstance(r, dict):
+                r.pop("out", None)
+    useful, planned, exported = encoder_flops(branch.backbone, feats, coords)
+    res["encoder_gflop_useful"] = useful / 1e9
+    res["encoder_gflop_planned"], res["encoder_gflop_exported"] = planned / 1e9, exported / 1e9
+    enc = rows["encoder"]
+    for key in ("ours_torch", "ours_ort", "spconv"):
+        if key in enc:
+            res[f"encoder_gflops_useful_{key}"] = useful / (enc[key]["best"] * 1e6)
+    res["encoder_gflops_planned_ours_torch"] = planned / (enc["ours_torch"]["best"] * 1e6)
     res["rows"] = rows
     res["bev_abs_max"] = float(bev.abs().max())
     return res, sessions
@@ -450,7 +491,7 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for all three")
-    ap.add_argument("--repeat", type=int, default=7, help="timed calls after a warm-up (best and median kept)")
+    ap.add_argument("--repeat", type=int, default=7, help="timed rounds after a warm-up, every backend once per round (best and median kept)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--clouds", default=",".join(CLOUDS),
                     help=f"comma-separated clouds out of {', '.join(CLOUDS)} (default: all)")
@@ -466,7 +507,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     street = synth_cloud(args.seed)
     out: dict = {"threads": args.threads, "repeat": args.repeat, "torch": torch.__version__,
-                 "cpu": platform.processor(), "matmul_gflops": matmul_gflops(), "clouds": {}}
+                 "cpu": platform.processor(), "clouds": {}}
     branch = LidarBranch(VOXELIZE, BACKBONE)
     init_weights(branch, torch.from_numpy(street))
     sessions = None
@@ -487,31 +528,33 @@ def _print(name: str, res: dict, run: dict) -> None:
           f"(cap {VOXELIZE['max_voxels'][1]}, {res['points_per_voxel_at_cap']} at the point cap); "
           f"threads={run['threads']}; torch {run['torch']}; spconv {res['spconv']}")
     cols = [("ours torch", "ours_torch"), ("ours ORT", "ours_ort"), ("spconv", "spconv")]
-    head = f"{'stage':<10}" + "".join(f"{c:>14}{'MiB':>7}" for c, _ in cols) + f"{'torch/sp':>10}{'ORT/sp':>9}"
+    head = (f"{'stage':<10}" + "".join(f"{c:>14}{'MiB':>7}" for c, _ in cols)
+            + f"{'torch/sp':>16}{'ORT/sp':>16}")
     print(head)
     print("-" * len(head))
-    for name, r in res["rows"].items():
-        line = f"{name:<10}"
+    for stage, r in res["rows"].items():
+        line = f"{stage:<10}"
         for _, key in cols:
-            ms, mib = r.get(f"{key}_ms"), r.get(f"{key}_mib")
-            if ms is None:
+            if key not in r:
                 line += f"{'-':>14}{'-':>7}"
             else:
-                line += f"{ms['best']:>11.1f} ms" + (f"{mib:>7.0f}" if mib is not None else f"{'?':>7}")
+                mib = r[key]["mib"]
+                line += f"{r[key]['best']:>11.1f} ms" + (f"{mib:>7.0f}" if mib is not None else f"{'?':>7}")
         for key in ("ratio_torch_vs_spconv", "ratio_ort_vs_spconv"):
-            line += f"{r[key]:>9.2f}x" if key in r else f"{'-':>9} "
+            line += (f"{r[key]['best']:>8.2f}x ({r[key]['paired_median']:.2f})" if key in r
+                     else f"{'-':>16}")
         print(line)
-    print(f"ms = best of {run['repeat']} calls (medians in --json); MiB = peak resident-memory "
-          f"growth during one call; ratios = best / best. fp32 matmul 2048^3: "
-          f"{run['matmul_gflops']:.1f} GFLOP/s")
+    print(f"ms = best of {run['repeat']} rounds, backends interleaved (medians in --json); MiB = peak "
+          f"resident-memory growth during one call; ratios = best / best (median of the per-round "
+          f"ratios). fp32 matmul 2048^3, timed among the encoder rounds: {res['matmul_gflops']:.1f} GFLOP/s")
     print(f"encoder work: {res['encoder_gflop_useful']:.2f} GFLOP useful (active taps), "
           f"{res['encoder_gflop_planned']:.2f} GFLOP gathered by eager torch (plane spans), "
-          f"{res['encoder_gflop_padded']:.2f} GFLOP in the exported graph (all taps)")
-    print(f"useful GFLOP/s: torch {res['encoder_gflops_useful_torch']:.1f} "
-          f"({res['encoder_gflops_planned_torch']:.1f} on the gathered work)"
-          + (f", ORT {res['encoder_gflops_useful_ort']:.1f}" if "encoder_gflops_useful_ort" in res else "")
+          f"{res['encoder_gflop_exported']:.2f} GFLOP in the exported graph (unmerged plane spans)")
+    print(f"useful GFLOP/s: torch {res['encoder_gflops_useful_ours_torch']:.1f} "
+          f"({res['encoder_gflops_planned_ours_torch']:.1f} on the gathered work)"
+          + (f", ORT {res['encoder_gflops_useful_ours_ort']:.1f}" if "encoder_gflops_useful_ours_ort" in res else "")
           + (f", spconv {res['encoder_gflops_useful_spconv']:.1f}" if "encoder_gflops_useful_spconv" in res else "")
-          + f"; fp32 matmul 2048^3 {run['matmul_gflops']:.1f}")
+          + f"; fp32 matmul {res['matmul_gflops']:.1f}")
     for k in ("ort_voxel_coords_equal", "ort_voxel_feats_max_err", "ort_bev_max_err",
               "spconv_same_voxel_set", "spconv_bev_max_err", "bev_abs_max", "onnx_export_s"):
         if k in res:

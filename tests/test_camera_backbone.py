@@ -1,12 +1,13 @@
 """ResNet + FPN: shapes, official key layout, training-mode behaviour, golden e2e slice."""
 import ast
+import json
 
 import numpy as np
 import pytest
 import torch
 
 from admap.fpn import FPN
-from admap.golden import load_strict
+from admap.golden import NOISE_BOUNDS, load_strict
 from admap.lss import LSSTransform
 from admap.resnet import ResNet
 
@@ -143,7 +144,10 @@ def test_camera_branch_matches_e2e_intermediates(golden_root):
         feats = feats.view(b, n, *feats.shape[1:])
         out = lss(feats, t("camera2ego"), t("cam_intrinsics"), t("img_aug_matrix"), t("lidar2ego"), hw)
     err = lambda a, ref: float((a - torch.from_numpy(np.array(outputs[ref]))).abs().max())  # noqa: E731
-    assert err(feats, "img_feats") < 1e-4
-    assert err(out["depth"], "depth") < 1e-4
-    assert err(out["bev"][:, :16], "cam_bev_c16") < 1e-3
-    assert err(out["bev"].mean(1), "cam_bev_chmean") < 1e-3
+    # the fixture's tolerance (its depth alone is 2e-4 from a float64 evaluation), and the
+    # measured float32 noise bound of the camera BEV (admap.golden.NOISE_BOUNDS)
+    tol = json.loads((e2e / "meta.json").read_text())["tolerance"]
+    assert err(feats, "img_feats") < tol
+    assert err(out["depth"], "depth") < tol
+    assert err(out["bev"][:, :16], "cam_bev_c16") < NOISE_BOUNDS[("e2e_fusion_small", "cam_bev_c16")]
+    assert err(out["bev"].mean(1), "cam_bev_chmean") < tol

@@ -166,3 +166,39 @@ def test_fused_means_match_loop_reference(seed, max_points, max_voxels):
 def test_fused_means_empty_cloud():
     means, coors, counts = hard_voxelize_mean(torch.zeros(0, 5), VOXEL, RANGE, 10, 100)
     assert means.shape == (0, 5) and coors.shape == (0, 3) and counts.shape == (0,)
+
+
+@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
+@pytest.mark.parametrize("seed,max_points,max_voxels", [(10, 10, 120000), (11, 3, 60), (12, 1, 7)])
+def test_grid_order_lists_the_same_voxels_sorted(monkeypatch, traced, seed, max_points, max_voxels):
+    """``order="grid"``: the voxels the official rules keep (voxel cap by first appearance
+    included), sorted by (x, y, z), from the eager path and from the path traced graphs take."""
+    if traced:
+        monkeypatch.setattr("admap.voxelize.exporting", lambda: True)
+    pts = clustered_cloud(seed)
+    pts[::101, 4] = np.nan
+    voxels, coors, counts = loop_voxelize(pts, VOXEL, RANGE, max_points, max_voxels)
+    order = np.lexsort((coors[:, 2], coors[:, 1], coors[:, 0]))
+    got = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, max_points, max_voxels, order="grid")
+    for g, r in zip(got, (voxels[order], coors[order], counts[order])):
+        np.testing.assert_array_equal(g.numpy(), r)
+    means, got_coors, got_counts = hard_voxelize_mean(torch.from_numpy(pts), VOXEL, RANGE, max_points,
+                                                      max_voxels, order="grid")
+    np.testing.assert_array_equal(got_coors.numpy(), coors[order])
+    np.testing.assert_array_equal(got_counts.numpy(), counts[order])
+    ref = (voxels.sum(1) / np.maximum(counts, 1)[:, None])[order]
+    np.testing.assert_allclose(means.numpy(), ref, rtol=1e-6, atol=1e-6)
+    assert len(coors) == min(max_voxels, len(coors)) and (counts == max_points).any()
+
+
+def test_traced_path_matches_loop_reference(monkeypatch):
+    """The path traced graphs take, run eagerly, in the official first-appearance order."""
+    monkeypatch.setattr("admap.voxelize.exporting", lambda: True)
+    pts = clustered_cloud(13)
+    for max_voxels in (120000, 40):
+        check_equal(pts, max_points=5, max_voxels=max_voxels)
+
+
+def test_rejects_unknown_order():
+    with pytest.raises(ValueError, match="order"):
+        hard_voxelize(torch.zeros(10, 5), VOXEL, RANGE, 10, 100, order="random")

@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         worst = all(r.ok for r in results)
         print(f"{d.name} ({cls}): {'OK' if worst else 'FAIL'}")
         for r in results:
-            bound = "exact" if r.exact else f"tol {r.tolerance:g}"
+            bound = "exact" if r.exact else f"tol {r.tolerance:g}" + (
+                f", float32 noise bound; fixture tol {fixture.tolerance:g}" if r.noise_bound else "")
             print(f"  {r.name:<32} max_abs_err={r.max_abs_err:.3e}  ({bound})"
                   f"{'' if r.ok else '  <-- exceeds'}")
         if not worst:
