@@ -85,17 +85,22 @@ def _threads(threads: int | None) -> int:
 
 
 class OrtBackend:
-    """ONNX Runtime, CPU provider, all graph optimisations on."""
+    """ONNX Runtime, CPU provider, all graph optimisations on.
+
+    ``spin=False`` stops the intra-op threads from busy-waiting after a run, so that work
+    done between runs (other backends timed side by side) gets the cores."""
 
     name = "ort"
 
-    def __init__(self, model_dir: ModelDir, threads: int | None = None):
+    def __init__(self, model_dir: ModelDir, threads: int | None = None, spin: bool = True):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.intra_op_num_threads = _threads(threads)
         so.inter_op_num_threads = 1
+        if not spin:
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(model_dir.file("onnx")), so, providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]

@@ -326,8 +326,19 @@ def _onednn_linear():
         return None
 
 
+def _onednn_min_channels() -> int:
+    """Output width from which eager GEMMs use oneDNN: 64 on AVX-512 CPUs, where oneDNN beat
+    MKL over two threads at 64+ channels (306-340 vs 243-292 GFLOP/s on a Xeon); none
+    elsewhere, since on an AVX2 EPYC the encoder ran 5-15 % faster with MKL throughout."""
+    try:
+        wide = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
+    except (AttributeError, RuntimeError):
+        wide = False
+    return 64 if wide else 1 << 30
+
+
 ONEDNN_LINEAR = _onednn_linear()
-ONEDNN_MIN_CHANNELS = 64
+ONEDNN_MIN_CHANNELS = _onednn_min_channels()
 ONEDNN_MIN_ROWS = 1024
 
 
@@ -356,8 +367,8 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
 
     Every block is gathered into one reused buffer and multiplied straight into its rows of
     the output, each group with only the weight taps of its span; bias, residual and ReLU are
-    applied to the block while it is in cache. Wide outputs use oneDNN's GEMM, which scales
-    better than MKL's over two threads at 64+ channels. The result is a view of storage
+    applied to the block while it is in cache. Wide outputs use oneDNN's GEMM on AVX-512
+    CPUs, where it scales better than MKL's over two threads at 64+ channels. The result is a view of storage
     with a zero row after it, which the next conv gathers from without a copy. ``packed``
     keeps oneDNN's packed weights per tap span across calls (the caller clears it when the
     weight changes).

@@ -16,7 +16,8 @@ Method (printed with the results):
   stage's FLOPs with torch's FLOP counter; the machine's fp32 GEMM rate is measured with a
   large matmul in the same run, and floor = total GFLOP / GEMM rate.
 Backends: torch (eager, stripped deploy model), ts (exported TorchScript), ort (ONNX Runtime
-CPU, all graph optimisations), official (full training structure in eval mode, all decoder
+CPU, all graph optimisations, no busy-waiting between runs, which would take the cores from the
+backend timed next), official (full training structure in eval mode, all decoder
 stacks run as the research code does at inference).
 """
 from __future__ import annotations
@@ -147,7 +148,7 @@ def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int
     if backend == "ts":
         return TorchScriptBackend(md, threads)
     if backend == "ort":
-        return OrtBackend(md, threads)
+        return OrtBackend(md, threads, spin=False)  # backends interleave: no busy-waiting
     return _Official(model, names)
 
 

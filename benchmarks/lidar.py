@@ -382,6 +382,9 @@ def onnx_sessions(branch, points, feats, coords, threads, res) -> tuple:
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.enable_cpu_mem_arena = False
+    # no busy-waiting between runs: the backends are timed interleaved, and spinning ORT
+    # threads would take the cores from the torch and spconv calls that follow
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     with tempfile.TemporaryDirectory() as tmp:
         te = time.perf_counter()
         export(_VoxelStage(branch), (points,), f"{tmp}/vox.onnx",

@@ -29,3 +29,23 @@ def test_fps_quick_json_schema(tmp_path, fusion_model):
     assert r["gemm_gflops_per_s"] > 0 and r["total_gflop"] > 0 and r["floor_ms"] > 0
     assert "torch" in r["machine"] and png.stat().st_size > 10_000
     assert "Method" in res.stdout and "stage breakdown" in res.stdout
+
+
+def test_lidar_benchmark_json_schema(tmp_path):
+    """benchmarks/lidar.py on one cloud without the ONNX column: both stages timed, the
+    encoder work counted, the matmul yardstick timed among the encoder rounds."""
+    out = tmp_path / "lidar.json"
+    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "lidar.py"), "--no-onnx", "--clouds", "street",
+                          "--repeat", "2", "--json", str(out)], capture_output=True, text=True, timeout=1200, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(out.read_text())["clouds"]["street"]
+    assert r["voxels"] > 20000 and r["points_in_range"] < r["points"]
+    for stage in ("voxelize", "encoder"):
+        row = r["rows"][stage]["ours_torch"]
+        assert len(row["times"]) == 2 and 0 < row["best"] <= row["median"] and "out" not in row
+        assert "ours_ort" not in r["rows"][stage]
+        if "spconv" in r["rows"][stage]:
+            assert r["rows"][stage]["ratio_torch_vs_spconv"]["best"] > 0
+    assert 0 < r["encoder_gflop_useful"] <= r["encoder_gflop_planned"]
+    assert r["encoder_gflop_exported"] <= r["encoder_gflop_planned"] + 1e-9
+    assert r["matmul_gflops"] > 0 and r["encoder_gflops_useful_ours_torch"] > 0
