@@ -115,8 +115,8 @@ class _SortedVoxels:
     """The eager front half of hard voxelization: kept points sorted by voxel key, ties in
     input order.
 
-    ``skey`` the sorted int32 keys, ``src`` the point index of each sorted point,
-    ``starts``/``sizes`` the runs of equal keys (one per occupied voxel, in grid order).
+    ``src`` the point index of each sorted point; ``keys``/``starts``/``sizes`` the runs
+    of equal int32 keys (one per occupied voxel, in grid order).
     """
 
     def __init__(self, points: Tensor, voxel_size: Sequence[float],
@@ -126,13 +126,10 @@ class _SortedVoxels:
         self.num_points = points.shape[0]
         key, keep = _eager_keys(points, dims, voxel_size, point_cloud_range)
         idx = torch.nonzero(keep)[:, 0]
-        self.skey, spos = torch.sort(key.index_select(0, idx).to(torch.int32), stable=True)
+        skey, spos = torch.sort(key.index_select(0, idx).to(torch.int32), stable=True)
         self.src = idx.index_select(0, spos)
-        k = self.skey.shape[0]
-        is_start = torch.ones(k, dtype=torch.bool, device=points.device)
-        torch.ne(self.skey[1:], self.skey[:-1], out=is_start[1:])
-        self.starts = torch.nonzero(is_start)[:, 0]
-        self.sizes = torch.diff(self.starts, append=self.starts.new_full((1,), k))
+        self.keys, self.sizes = torch.unique_consecutive(skey, return_counts=True)
+        self.starts = torch.cumsum(self.sizes, 0) - self.sizes
 
     def kept_runs(self, max_voxels: int, order: str) -> Tensor | None:
         """Runs of the first ``max_voxels`` voxels by first appearance, in ``order``; None
@@ -150,8 +147,8 @@ class _SortedVoxels:
 
     def coords(self, runs: Tensor | None) -> Tensor:
         """(M, 3) int64 (x, y, z) of the given runs (all when None)."""
-        starts = self.starts if runs is None else self.starts.index_select(0, runs)
-        return _key_coords(self.skey.index_select(0, starts), self.gy, self.gz).long()
+        keys = self.keys if runs is None else self.keys.index_select(0, runs)
+        return _key_coords(keys, self.gy, self.gz).long()
 
 
 def _eager_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float],
