@@ -188,7 +188,9 @@ def test_grid_order_lists_the_same_voxels_sorted(monkeypatch, traced, seed, max_
     np.testing.assert_array_equal(got_counts.numpy(), counts[order])
     ref = (voxels.sum(1) / np.maximum(counts, 1)[:, None])[order]
     np.testing.assert_allclose(means.numpy(), ref, rtol=1e-6, atol=1e-6)
-    assert len(coors) == min(max_voxels, len(coors)) and (counts == max_points).any()
+    occupied = len(loop_voxelize(pts, VOXEL, RANGE, max_points, 10**9)[1])
+    assert len(coors) == min(max_voxels, occupied) and (counts == max_points).any()
+    assert (occupied > max_voxels) == (max_voxels < 120000), "the small caps must bind"
 
 
 def test_traced_path_matches_loop_reference(monkeypatch):
