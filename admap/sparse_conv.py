@@ -368,10 +368,10 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
     Every block is gathered into one reused buffer and multiplied straight into its rows of
     the output, each group with only the weight taps of its span; bias, residual and ReLU are
     applied to the block while it is in cache. Wide outputs use oneDNN's GEMM on AVX-512
-    CPUs, where it scales better than MKL's over two threads at 64+ channels. The result is a view of storage
-    with a zero row after it, which the next conv gathers from without a copy. ``packed``
-    keeps oneDNN's packed weights per tap span across calls (the caller clears it when the
-    weight changes).
+    CPUs, where it scales better than MKL's over two threads at 64+ channels. The result is
+    a view of storage with a zero row after it, which the next conv gathers from without a
+    copy. ``packed`` keeps oneDNN's packed weights per tap span across calls (the caller
+    clears it when the weight changes).
     """
     k, cin, cout = weight.shape
     table = _zero_padded(features)

@@ -93,10 +93,7 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     first = spos.index_select(0, starts)
     is_first = torch.zeros_like(spos, dtype=torch.bool).index_fill(0, first, 1)
     rank = (torch.cumsum(is_first, 0) - 1).index_select(0, first)
-    if order == "grid":
-        kept = torch.nonzero(rank < max_voxels)[:, 0]
-    else:
-        kept = torch.empty_like(starts).scatter(0, rank, _iota(starts))[:max_voxels]
+    kept = _first_runs(rank, max_voxels, order)
 
     kstart = starts.index_select(0, kept)
     num_points = torch.clamp(sizes.index_select(0, kept), max=max_num_points)
@@ -140,10 +137,7 @@ class _SortedVoxels:
             return None
         first = self.src.index_select(0, self.starts)
         seen = torch.zeros(self.num_points, dtype=torch.bool, device=first.device).index_fill_(0, first, True)
-        rank = (torch.cumsum(seen, 0) - 1).index_select(0, first)
-        if order == "grid":
-            return torch.nonzero(rank < max_voxels)[:, 0]
-        return torch.empty_like(rank).scatter_(0, rank, torch.arange(m, device=rank.device))[:max_voxels]
+        return _first_runs((torch.cumsum(seen, 0) - 1).index_select(0, first), max_voxels, order)
 
     def coords(self, runs: Tensor | None) -> Tensor:
         """(M, 3) int64 (x, y, z) of the given runs (all when None)."""
@@ -237,6 +231,14 @@ def _prepare(points: Tensor, voxel_size: Sequence[float], point_cloud_range: Seq
         raise ValueError(f"order must be 'appearance' or 'grid', got {order!r}")
     eager = not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
     return points.float(), eager
+
+
+def _first_runs(rank: Tensor, max_voxels: int, order: str) -> Tensor:
+    """The runs (voxels) whose first-appearance ``rank`` is below ``max_voxels``: ascending,
+    i.e. in grid order, or in appearance order."""
+    if order == "grid":
+        return torch.nonzero(rank < max_voxels)[:, 0]
+    return torch.empty_like(rank).scatter(0, rank, _iota(rank))[:max_voxels]
 
 
 def _key_coords(key: Tensor, gy: int, gz: int) -> Tensor:
