@@ -32,6 +32,7 @@ Weights keep the layout of the spconv copy vendored by mmdet3d: (k0, k1, k2, Cin
 from __future__ import annotations
 
 import math
+import threading
 import weakref
 from typing import Sequence
 
@@ -95,7 +96,8 @@ class SparseTensor:
             grid = torch.full((volume,), m, dtype=dtype, device=self.coords.device)
             rows = torch.ones_like(self.coords[:, 0], dtype=dtype).cumsum(0, dtype=dtype) - 1
             shifted = self.coords + torch.tensor((0,) + tuple(border), device=self.coords.device)
-            self.cache[key] = grid.scatter(0, linear_index(shifted, shape), rows)
+            cells = linear_index(shifted, shape)
+            self.cache[key] = grid.scatter(0, cells, rows) if exporting() else grid.scatter_(0, cells, rows)
         return self.cache[key]
 
     def dense(self) -> Tensor:
@@ -359,6 +361,21 @@ def _padded_empty(like: Tensor, rows: int, cols: int) -> Tensor:
     return out
 
 
+_WORKSPACE = threading.local()
+
+
+def _workspace(like: Tensor, numel: int) -> Tensor:
+    """A per-thread scratch buffer of at least ``numel`` elements, reused by every conv: the
+    gather blocks are the largest allocations of an encoder pass, and allocating them afresh
+    makes the allocator map and fault in new pages for each conv."""
+    key = (like.dtype, like.device)
+    buf = getattr(_WORKSPACE, "buffers", {}).get(key)
+    if buf is None or buf.numel() < numel:
+        buf = like.new_empty(max(numel, 1))
+        _WORKSPACE.buffers = {**getattr(_WORKSPACE, "buffers", {}), key: buf}
+    return buf[:numel]
+
+
 def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor | None = None,
                    residual: Tensor | None = None, relu: bool = False,
                    packed: dict | None = None) -> Tensor:
@@ -378,7 +395,7 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
     store = _padded_empty(features, plan.rows, cout)
     out = store[:plan.rows]
     sizes = [min(b - a, _blocks((hi - lo) * cin)) * (hi - lo) for a, b, lo, hi, _ in plan.groups]
-    buf = features.new_empty(max(sizes, default=0), cin)
+    buf = _workspace(features, max(sizes, default=0) * cin).view(-1, cin)
     zero = features.new_zeros(cout) if bias is None else bias
     for a, b, lo, hi, rules in plan.groups:
         kc = (hi - lo) * cin

@@ -23,7 +23,9 @@ order, so that a noisy machine's slow spells fall on all of them; ratios are giv
 best and as the median of the per-round ratios. A large fp32 matmul runs among the encoder
 rounds as a yardstick for the encoder's GFLOP/s (counted over the valid rule pairs, i.e. the
 useful work, over the plane-span taps that eager inference gathers, and over the unmerged
-plane spans of the exported graph).
+plane spans of the exported graph). The useful work at that matmul rate is a floor for any
+exact fp32 gather -> GEMM encoder (it leaves out the gathers and the rule tables); the run
+prints it, and the share of the matmul rate that 0.5x spconv's time would need.
 
     python benchmarks/lidar.py [--threads 2] [--repeat 7] [--clouds street,cluttered] [--json OUT] [--no-onnx]
 """
@@ -486,6 +488,11 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
         if key in enc:
             res[f"encoder_gflops_useful_{key}"] = useful / (enc[key]["best"] * 1e6)
     res["encoder_gflops_planned_ours_torch"] = planned / (enc["ours_torch"]["best"] * 1e6)
+    res["encoder_floor_ms"] = useful / (res["matmul_gflops"] * 1e6)
+    if "spconv" in enc:
+        target = 0.5 * enc["spconv"]["best"]
+        res["encoder_target_ms"] = target
+        res["encoder_target_matmul_fraction"] = useful / (target * 1e6) / res["matmul_gflops"]
     res["rows"] = rows
     res["bev_abs_max"] = float(bev.abs().max())
     return res, sessions
@@ -558,6 +565,12 @@ def _print(name: str, res: dict, run: dict) -> None:
           + (f", ORT {res['encoder_gflops_useful_ours_ort']:.1f}" if "encoder_gflops_useful_ours_ort" in res else "")
           + (f", spconv {res['encoder_gflops_useful_spconv']:.1f}" if "encoder_gflops_useful_spconv" in res else "")
           + f"; fp32 matmul {res['matmul_gflops']:.1f}")
+    line = (f"floor: the useful work alone at the matmul rate takes {res['encoder_floor_ms']:.0f} ms "
+            "(no gather, no rules)")
+    if "encoder_target_ms" in res:
+        line += (f"; 0.5x spconv = {res['encoder_target_ms']:.0f} ms needs "
+                 f"{100 * res['encoder_target_matmul_fraction']:.0f} % of the matmul rate on the useful work")
+    print(line)
     for k in ("ort_voxel_coords_equal", "ort_voxel_feats_max_err", "ort_bev_max_err",
               "spconv_same_voxel_set", "spconv_bev_max_err", "bev_abs_max", "onnx_export_s"):
         if k in res:

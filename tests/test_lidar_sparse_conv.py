@@ -260,3 +260,51 @@ def test_export_span_groups_match_gather(cls, kw):
     plain = sc.grouped_matmul(feats, groups, inverse, w, bias, relu=True)
     torch.testing.assert_close(plain, torch.relu(sc.gather_matmul(feats, rules, w) + bias),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_gather_workspace_is_per_thread_and_grows():
+    """The reused gather buffer belongs to one thread (concurrent requests never share it)
+    and grows when a wider block needs more room."""
+    import threading
+
+    like = torch.zeros(1)
+    small = sc._workspace(like, 10)
+    assert sc._workspace(like, 10).data_ptr() == small.data_ptr()
+    big = sc._workspace(like, 10_000)
+    assert big.numel() == 10_000 and sc._workspace(like, 10).data_ptr() == big.data_ptr()
+    other = []
+    t = threading.Thread(target=lambda: other.append(sc._workspace(like, 10).data_ptr()))
+    t.start()
+    t.join()
+    assert other[0] != big.data_ptr()
+
+
+def test_planned_convs_in_concurrent_threads_match_sequential():
+    """Two threads running planned convs on different sites at once get the results of
+    sequential calls."""
+    import threading
+
+    conv = SubMConv3d(3, 8, 3, padding=1)
+    inputs = [random_sites(seed, n=600) for seed in (6, 7)]
+    with torch.no_grad():
+        expected = [conv(SparseTensor(f, c, SHAPE, 2)).features.clone() for c, f in inputs]
+    got, errors = [[], []], []
+
+    def work(i):
+        try:
+            with torch.no_grad():
+                for _ in range(20):
+                    c, f = inputs[i]
+                    got[i].append(conv(SparseTensor(f, c, SHAPE, 2)).features.clone())
+        except Exception as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for i in (0, 1):
+        for out in got[i]:
+            assert torch.equal(out, expected[i])
