@@ -25,7 +25,9 @@ rounds as a yardstick for the encoder's GFLOP/s (counted over the valid rule pai
 useful work, over the plane-span taps that eager inference gathers, and over the unmerged
 plane spans of the exported graph). The useful work at that matmul rate is a floor for any
 exact fp32 gather -> GEMM encoder (it leaves out the gathers and the rule tables); the run
-prints it, and the share of the matmul rate that 0.5x spconv's time would need.
+prints it, the share of the matmul rate that 0.5x spconv's time would need, and the time of
+the eager encoder's GEMMs alone (its block shapes on cached operands, timed among the
+encoder rounds too).
 
     python benchmarks/lidar.py [--threads 2] [--repeat 7] [--clouds street,cluttered] [--json OUT] [--no-onnx]
 """
@@ -46,6 +48,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from admap import sparse_conv  # noqa: E402
 from admap.lidar_branch import LidarBranch  # noqa: E402
 from admap.sparse_conv import (SparseConv3d, SubMConv3d, TapPlan, plane_span_group,  # noqa: E402
                                strided_output_coords, tap_rules)
@@ -266,12 +269,14 @@ def matmul_fn(n: int = 2048):
     return (lambda: a @ b), 2.0 * n**3
 
 
-def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
+def encoder_flops(backbone, feats, coords) -> tuple[float, float, float, list]:
     """(useful, planned, exported) FLOPs of the encoder's convolutions on these voxels:
     useful counts the taps that hit an active site, planned the taps that eager inference
     gathers (``TapPlan`` plane spans, small groups merged into the full span), exported the
-    taps of the exported graph's unmerged plane spans (``span_groups``)."""
+    taps of the exported graph's unmerged plane spans (``span_groups``); and the (rows, K,
+    N) shapes of the GEMM blocks that eager inference multiplies."""
     useful, planned, exported = 0.0, 0.0, 0.0
+    blocks = []
 
     def hook(mod, inp):
         nonlocal useful, planned, exported
@@ -283,6 +288,10 @@ def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
         useful += per_tap * float((rules < n).sum())
         plan = TapPlan(rules, n, planes)
         planned += per_tap * sum((b - a) * (hi - lo) for a, b, lo, hi, _ in plan.groups)
+        for a, b, lo, hi, _ in plan.groups:
+            kc = (hi - lo) * mod.in_channels
+            step = sparse_conv._blocks(kc)
+            blocks.extend((min(step, b - i), kc, mod.out_channels) for i in range(a, b, step))
         group = plane_span_group(rules, n, planes)
         span = group % planes - torch.div(group, planes, rounding_mode="floor") + 1
         exported += per_tap * (rules.shape[1] // planes) * float(span.sum())
@@ -293,7 +302,22 @@ def encoder_flops(backbone, feats, coords) -> tuple[float, float, float]:
         backbone(feats, coords, 1)
     for h in hooks:
         h.remove()
-    return useful, planned, exported
+    return useful, planned, exported, blocks
+
+
+def gemm_fn(blocks: list):
+    """The eager encoder's GEMMs alone: every block shape of ``encoder_flops`` multiplied
+    once, on operands that stay in cache, without the gathers, rule tables and epilogues."""
+    a = torch.randn(max(r * k for r, k, _ in blocks))
+    w = torch.randn(max(k * n for _, k, n in blocks))
+    out = torch.empty(max(r * n for r, _, n in blocks))
+    bias = torch.zeros(max(n for *_, n in blocks))
+
+    def run():
+        for r, k, n in blocks:
+            torch.addmm(bias[:n], a[:r * k].view(r, k), w[:k * n].view(k, n), out=out[:r * n].view(r, n))
+
+    return run
 
 
 def spconv_encoder(backbone):
@@ -454,11 +478,14 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
         res["spconv"] = sp
     else:
         vox_fns["spconv"], enc_fns["spconv"], res["spconv"] = sp
+    useful, planned, exported, blocks = encoder_flops(branch.backbone, feats, coords)
     matmul, matmul_flop = matmul_fn()
     enc_fns["matmul"] = matmul
+    enc_fns["gemms"] = gemm_fn(blocks)
     rows = {"voxelize": measure(vox_fns, args.repeat), "encoder": measure(enc_fns, args.repeat)}
     matmul_row = rows["encoder"].pop("matmul")
     res["matmul_gflops"] = matmul_flop / (matmul_row["best"] * 1e6)
+    res["encoder_gemms_only_ms"] = rows["encoder"].pop("gemms")["best"]
     bev = rows["encoder"]["ours_torch"]["out"]
     res["voxels"] = int(feats.shape[0])
     res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == VOXELIZE["max_num_points"]).sum())
@@ -480,7 +507,6 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
         for r in stage.values():
             if isinstance(r, dict):
                 r.pop("out", None)
-    useful, planned, exported = encoder_flops(branch.backbone, feats, coords)
     res["encoder_gflop_useful"] = useful / 1e9
     res["encoder_gflop_planned"], res["encoder_gflop_exported"] = planned / 1e9, exported / 1e9
     enc = rows["encoder"]
@@ -565,8 +591,8 @@ def _print(name: str, res: dict, run: dict) -> None:
           + (f", ORT {res['encoder_gflops_useful_ours_ort']:.1f}" if "encoder_gflops_useful_ours_ort" in res else "")
           + (f", spconv {res['encoder_gflops_useful_spconv']:.1f}" if "encoder_gflops_useful_spconv" in res else "")
           + f"; fp32 matmul {res['matmul_gflops']:.1f}")
-    line = (f"floor: the useful work alone at the matmul rate takes {res['encoder_floor_ms']:.0f} ms "
-            "(no gather, no rules)")
+    line = (f"floor: the useful work alone at the matmul rate takes {res['encoder_floor_ms']:.0f} ms, "
+            f"our GEMMs alone {res['encoder_gemms_only_ms']:.0f} ms (same blocks in cache; no gather, no rules)")
     if "encoder_target_ms" in res:
         line += (f"; 0.5x spconv = {res['encoder_target_ms']:.0f} ms needs "
                  f"{100 * res['encoder_target_matmul_fraction']:.0f} % of the matmul rate on the useful work")

@@ -50,6 +50,7 @@ def test_lidar_benchmark_json_schema(tmp_path):
     assert r["encoder_gflop_exported"] <= r["encoder_gflop_planned"] + 1e-9
     assert r["matmul_gflops"] > 0 and r["encoder_gflops_useful_ours_torch"] > 0
     assert 0 < r["encoder_floor_ms"] < r["rows"]["encoder"]["ours_torch"]["best"]
+    assert 0 < r["encoder_gemms_only_ms"] and not {"gemms", "matmul"} & set(r["rows"]["encoder"])
     if "spconv" in r["rows"]["encoder"]:
         assert r["encoder_target_ms"] == 0.5 * r["rows"]["encoder"]["spconv"]["best"]
         assert r["encoder_target_matmul_fraction"] > 0
