@@ -42,23 +42,30 @@ def grid_size(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -
     return [int(v) for v in np.round((rng[3:] - rng[:3]) / vs)]
 
 
-def point_cells(points: Tensor, point_cloud_range: Sequence[float],
-                voxel_size: Sequence[float]) -> tuple[Tensor, Tensor]:
-    """Per-point voxel cell ``floor((p - min) / size)`` (N, 3) float32 and the (N,) mask of
-    points that are kept (cell inside the grid, every channel finite).
+def _traced_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float],
+                 point_cloud_range: Sequence[float]) -> tuple[Tensor, Tensor]:
+    """Int64 linear keys ``(x * gy + y) * gz + z`` of the points' cells and the mask of kept
+    points (cell inside the grid, every channel finite), for traced graphs.
 
-    The cells of dropped points are meaningless (possibly NaN or huge) and must be ignored.
-    ``0 <= c < d`` is tested as ``|c - (d - 1) / 2| <= (d - 1) / 2`` (exact for the integral
-    floats that ``floor`` returns, false for NaN) and finiteness as ``x - x == 0``.
+    Each axis is one 1-D column with scalar constants, which ONNX Runtime runs on its fast
+    elementwise paths (broadcasting over an (N, 3) block ran several times slower). The
+    cells are the official ``floor((p - min) / size)`` in float32; ``0 <= c <= d - 1`` is
+    false for NaN, and ``x - x == 0`` tests finiteness. Keys of dropped points are
+    meaningless and must be ignored.
     """
-    dims = grid_size(point_cloud_range, voxel_size)
-    rmin = torch.tensor(point_cloud_range[:3], dtype=torch.float32, device=points.device)
-    vs = torch.tensor(voxel_size, dtype=torch.float32, device=points.device)
-    half = torch.tensor([(d - 1) / 2 for d in dims], dtype=torch.float32, device=points.device)
-    cell = torch.floor((points[:, :3] - rmin) / vs)
-    inside = ((cell - half).abs() <= half).all(dim=1)
-    feats = points[:, 3:]
-    return cell, inside & ((feats - feats) == 0).all(dim=1)
+    vs = np.asarray(voxel_size, dtype=np.float32)
+    lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
+    key = keep = None
+    for axis in range(3):
+        cell = torch.floor((points[:, axis] - float(lo[axis])) / float(vs[axis]))
+        inside = (cell >= 0) & (cell <= dims[axis] - 1)
+        cell = torch.where(inside, cell, torch.zeros_like(cell)).long()
+        keep = inside if keep is None else keep & inside
+        key = cell if key is None else key * dims[axis] + cell
+    for axis in range(3, points.shape[1]):
+        f = points[:, axis]
+        keep = keep & ((f - f) == 0)
+    return key, keep
 
 
 def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
@@ -77,12 +84,11 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     if eager:
         return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points,
                                     max_voxels, order)
-    gx, gy, gz = grid_size(point_cloud_range, voxel_size)
-    cell, keep = point_cells(points, point_cloud_range, voxel_size)
+    gx, gy, gz = dims = grid_size(point_cloud_range, voxel_size)
+    key, keep = _traced_keys(points, dims, voxel_size, point_cloud_range)
 
     idx = torch.nonzero(keep)[:, 0]
-    c = cell.index_select(0, idx).long()
-    skey, spos = _stable_sort((c[:, 0] * gy + c[:, 1]) * gz + c[:, 2], gx * gy * gz)
+    skey, spos = _stable_sort(key.index_select(0, idx), gx * gy * gz)
     sorted_idx = idx.index_select(0, spos)
 
     is_start = skey != torch.cat([skey.new_full((1,), -1), skey])[:-1]

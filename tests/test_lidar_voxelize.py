@@ -90,7 +90,10 @@ def test_point_cap_keeps_first_points_in_input_order():
     assert coors[0].tolist() == [100, 200, 25]
 
 
-def test_cell_boundaries_and_range_edges():
+@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
+def test_cell_boundaries_and_range_edges(monkeypatch, traced):
+    if traced:
+        monkeypatch.setattr("admap.voxelize.exporting", lambda: True)
     pts = np.array([[-15.0, -30.0, -5.0, 1, 0],
                     [15.0, 0.0, 0.0, 1, 0],
                     [14.9999, 29.9999, 2.9999, 1, 0],
@@ -104,7 +107,10 @@ def test_cell_boundaries_and_range_edges():
     assert len(coors) == 5
 
 
-def test_non_finite_points_are_dropped():
+@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
+def test_non_finite_points_are_dropped(monkeypatch, traced):
+    if traced:
+        monkeypatch.setattr("admap.voxelize.exporting", lambda: True)
     pts = clustered_cloud(4, 300, 200, 50)
     bad = pts[:6].copy()
     bad[0, 0] = np.nan
