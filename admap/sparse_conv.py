@@ -37,6 +37,7 @@ import weakref
 from typing import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .tracing import exporting
@@ -221,6 +222,8 @@ def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padd
     border = _border(kernel, padding, dilation)
     occ = source.lookup(border).reshape(source.batch_size, *source.padded_shape(border)) \
         < source.coords.shape[0]
+    if exporting() and min(out_shape) > 0:
+        return _pooled_output_coords(occ, border, out_shape, kernel, stride, padding, dilation), out_shape
     for axis in (2, 1, 0):
         start = border[axis] - padding[axis]
         hit = None
@@ -232,6 +235,18 @@ def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padd
             hit = taps if hit is None else hit | taps
         occ = hit
     return torch.nonzero(occ), out_shape
+
+
+def _pooled_output_coords(occ: Tensor, border: Int3, out_shape: Int3, kernel: Int3, stride: Int3,
+                          padding: Int3, dilation: Int3) -> Tensor:
+    """``strided_output_coords`` for traced graphs: the OR over each window is a 3-D max
+    pool of the float occupancy, which ONNX Runtime runs about ten times faster than the
+    strided ``Slice`` s of the eager formulation (and eager PyTorch several times slower)."""
+    window = tuple(b - p for b, p in zip(border, padding))
+    extent = tuple((o - 1) * s + (k - 1) * d + 1 for o, s, k, d in zip(out_shape, stride, kernel, dilation))
+    occ = occ[(slice(None),) + tuple(slice(w, w + e) for w, e in zip(window, extent))]
+    hit = F.max_pool3d(occ.to(torch.float32)[:, None], kernel, stride, dilation=dilation)
+    return torch.nonzero(hit[:, 0] > 0)
 
 
 GATHER_BLOCK_ELEMENTS = 1 << 21

@@ -308,3 +308,19 @@ def test_planned_convs_in_concurrent_threads_match_sequential():
     for i in (0, 1):
         for out in got[i]:
             assert torch.equal(out, expected[i])
+
+
+@pytest.mark.parametrize("cls,kw", [c for c in CASES if c[0] is SparseConv3d])
+def test_traced_output_sites_equal_eager(cls, kw, monkeypatch):
+    """The max-pool formulation of strided output sites that traced graphs use lists the
+    same sites, in the same order, as the eager OR of strided slices."""
+    conv = cls(3, 4, **kw)
+    for seed in (8, 9):
+        coords, feats = random_sites(seed, n=300)
+        geom = conv._geometry()
+        eager, shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom)
+        monkeypatch.setattr(sc, "exporting", lambda: True)
+        traced, traced_shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom)
+        monkeypatch.setattr(sc, "exporting", lambda: False)
+        assert traced_shape == shape and len(eager) > 0
+        assert torch.equal(traced, eager)
