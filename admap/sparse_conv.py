@@ -240,8 +240,9 @@ def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padd
 def _pooled_output_coords(occ: Tensor, border: Int3, out_shape: Int3, kernel: Int3, stride: Int3,
                           padding: Int3, dilation: Int3) -> Tensor:
     """``strided_output_coords`` for traced graphs: the OR over each window is a 3-D max
-    pool of the float occupancy, which ONNX Runtime runs about ten times faster than the
-    strided ``Slice`` s of the eager formulation (and eager PyTorch several times slower)."""
+    pool of the float occupancy, which ONNX Runtime runs (cast included) about four times
+    faster than the strided ``Slice`` s of the eager formulation; eager PyTorch runs it
+    several times slower than the slices."""
     window = tuple(b - p for b, p in zip(border, padding))
     extent = tuple((o - 1) * s + (k - 1) * d + 1 for o, s, k, d in zip(out_shape, stride, kernel, dilation))
     occ = occ[(slice(None),) + tuple(slice(w, w + e) for w, e in zip(window, extent))]
