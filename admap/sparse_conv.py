@@ -97,8 +97,7 @@ class SparseTensor:
             grid = torch.full((volume,), m, dtype=dtype, device=self.coords.device)
             rows = torch.ones_like(self.coords[:, 0], dtype=dtype).cumsum(0, dtype=dtype) - 1
             shifted = self.coords + torch.tensor((0,) + tuple(border), device=self.coords.device)
-            cells = linear_index(shifted, shape)
-            self.cache[key] = grid.scatter(0, cells, rows) if exporting() else grid.scatter_(0, cells, rows)
+            self.cache[key] = grid.scatter_(0, linear_index(shifted, shape), rows)
         return self.cache[key]
 
     def dense(self) -> Tensor:
@@ -384,11 +383,11 @@ def _workspace(like: Tensor, numel: int) -> Tensor:
     """A per-thread scratch buffer of at least ``numel`` elements, reused by every conv: the
     gather blocks are the largest allocations of an encoder pass, and allocating them afresh
     makes the allocator map and fault in new pages for each conv."""
+    buffers = _WORKSPACE.__dict__.setdefault("buffers", {})
     key = (like.dtype, like.device)
-    buf = getattr(_WORKSPACE, "buffers", {}).get(key)
+    buf = buffers.get(key)
     if buf is None or buf.numel() < numel:
-        buf = like.new_empty(max(numel, 1))
-        _WORKSPACE.buffers = {**getattr(_WORKSPACE, "buffers", {}), key: buf}
+        buf = buffers[key] = like.new_empty(max(numel, 1))
     return buf[:numel]
 
 
