@@ -1,6 +1,6 @@
 """admap: ADMap / MapTR vectorized HD-map models in plain PyTorch, ready to deploy."""
-from .config import PRESETS, ADMapConfig, get_config
-from .official_config import UnsupportedConfigError, config_from_official
+from admap.config.presets import PRESETS, ADMapConfig, get_config
+from admap.config.official import UnsupportedConfigError, config_from_official
 
 __version__ = "0.1.0"
 
@@ -10,9 +10,9 @@ __all__ = ["ADMapConfig", "PRESETS", "get_config", "config_from_official", "Unsu
 
 def __getattr__(name):
     if name == "build_model":
-        from .model import build_model
+        from admap.modeling.model import build_model
         return build_model
     if name in ("load_checkpoint", "load_model", "save_checkpoint", "demo_checkpoint"):
-        from . import checkpoint
+        from admap.modeling import checkpoint
         return getattr(checkpoint, name)
     raise AttributeError(f"module 'admap' has no attribute {name!r}")

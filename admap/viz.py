@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .data.frame import MAP_CLASSES, FrameError, MapElement, SensorFrame
+from admap.data.frame import MAP_CLASSES, FrameError, MapElement, SensorFrame
 
 CLASS_COLORS = {"divider": "#ff8c00", "ped_crossing": "#1f5fd6", "boundary": "#16a34a"}
 PC_RANGE = (-15.0, -30.0, 15.0, 30.0)
@@ -145,7 +145,7 @@ def render(frame: SensorFrame, predictions: Optional[Sequence[MapElement]] = Non
 
 def predictions_for(path: Path, frame_id: str) -> list[MapElement]:
     """The predicted elements of ``frame_id`` from an evaluation-layout JSON file."""
-    from .eval.chamfer_ap import parse_frames
+    from admap.eval.chamfer_ap import parse_frames
 
     frames = parse_frames(json.loads(Path(path).read_text()), with_scores=True, where="pred.frames")
     if frame_id in frames:

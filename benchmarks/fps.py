@@ -41,9 +41,9 @@ import numpy as np
 import torch
 
 import admap
-from admap.config import PRESETS, get_config
-from admap.deploy import strip_for_deploy
-from admap.runtime import EagerBackend, ModelDir, OrtBackend, TorchBackend, TorchScriptBackend
+from admap.config.presets import PRESETS, get_config
+from admap.deploy.strip import strip_for_deploy
+from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchBackend, TorchScriptBackend
 
 STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
           ("DepthNet", ("pts_bbox_head.transformer.encoder.depth_net",)),

@@ -12,7 +12,7 @@ voxelized and encoded with the paper-size ADMap config (one set of weights, BN c
 the street cloud) by
 
 * ours, eager PyTorch (``LidarBranch.voxel_features``, i.e. voxel means, and the
-  plane-span grouped encoder of ``admap.sparse_conv.planned_matmul``);
+  plane-span grouped encoder of ``admap.modeling.lidar.sparse_conv.planned_matmul``);
 * ours, exported to ONNX (dynamo exporter, one graph per stage; the encoder graph groups
   output sites by plane span as eager does, without merging small groups) on onnxruntime CPU;
 * spconv 2.3.8 CPU (``PointToVoxel``, which returns the padded voxels without a mean, and
@@ -48,11 +48,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from admap import sparse_conv  # noqa: E402
-from admap.lidar_branch import LidarBranch  # noqa: E402
-from admap.sparse_conv import (SparseConv3d, SubMConv3d, TapPlan, plane_span_group,  # noqa: E402
+from admap.modeling.lidar import sparse_conv  # noqa: E402
+from admap.modeling.lidar.branch import LidarBranch  # noqa: E402
+from admap.modeling.lidar.sparse_conv import (SparseConv3d, SubMConv3d, TapPlan, plane_span_group,  # noqa: E402
                                strided_output_coords, tap_rules)
-from admap.sparse_encoder import SparseBasicBlock, SparseSequential  # noqa: E402
+from admap.modeling.lidar.sparse_encoder import SparseBasicBlock, SparseSequential  # noqa: E402
 
 VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
                 voxel_size=[0.15, 0.15, 0.2], max_voxels=[90000, 120000])

@@ -30,12 +30,12 @@ import numpy as np
 import torch
 
 import admap
-from admap.checkpoint import CheckpointError, load_model
-from admap.config import PRESETS, ADMapConfig, get_config
-from admap.deploy import DeployModule, count_flops, strip_for_deploy
-from admap.inputs import input_specs, output_specs
-from admap.official_config import UnsupportedConfigError, config_from_official
-from admap.runtime import sha256_file
+from admap.modeling.checkpoint import CheckpointError, load_model
+from admap.config.presets import PRESETS, ADMapConfig, get_config
+from admap.deploy.strip import DeployModule, count_flops, strip_for_deploy
+from admap.deploy.specs import input_specs, output_specs
+from admap.config.official import UnsupportedConfigError, config_from_official
+from admap.deploy.runtime import sha256_file
 
 PARITY_TOL = 1e-4
 ONNX_FILE = "1/model.onnx"
@@ -91,7 +91,7 @@ def load_for_export(checkpoint: str | None, config: str | None, init: str | None
 
 def parity_frames(cfg: ADMapConfig, counts: list[int], seed: int = 0) -> list[dict[str, torch.Tensor]]:
     """Realistic frames: synthetic scenes through the real preprocessing when available."""
-    from admap.sample_inputs import sample_inputs
+    from admap.deploy.sample_inputs import sample_inputs
 
     frames = []
     for i, n in enumerate(counts):

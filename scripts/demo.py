@@ -25,8 +25,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from admap.checkpoint import DEMO_CHECKPOINT  # noqa: E402
-from admap.runtime import sha256_file  # noqa: E402
+from admap.modeling.checkpoint import DEMO_CHECKPOINT  # noqa: E402
+from admap.deploy.runtime import sha256_file  # noqa: E402
 
 
 def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:

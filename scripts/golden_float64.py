@@ -20,8 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from admap import golden  # noqa: E402
 from admap.golden import runners_model  # noqa: E402
-from admap.lidar_branch import LidarBranch  # noqa: E402
-from admap.model import ADMap  # noqa: E402
+from admap.modeling.lidar.branch import LidarBranch  # noqa: E402
+from admap.modeling.model import ADMap  # noqa: E402
 
 
 def run(fx, threads: int, float64: bool) -> dict[str, np.ndarray]:

@@ -25,7 +25,7 @@ from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from admap.runtime import ModelDirError
+from admap.deploy.runtime import ModelDirError
 
 from . import __version__
 from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError

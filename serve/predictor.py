@@ -2,7 +2,7 @@
 runs the backend and turns its outputs into map elements.
 
 Decoding, validation and preprocessing are ``admap.data``'s (``decode_frame``,
-``preprocess``) and ``admap.inputs.validate_inputs``; this module only adds what an HTTP
+``preprocess``) and ``admap.deploy.specs.validate_inputs``; this module only adds what an HTTP
 upload needs on top: which parts must be there, header checks before decoding, limits, the
 image-size rule and field names the client recognises.
 
@@ -23,9 +23,9 @@ from typing import Mapping, Optional
 
 import numpy as np
 
-from admap.config import ADMapConfig
+from admap.config.presets import ADMapConfig
 from admap.data import FrameError, SensorFrame, decode_frame, encode_frame, preprocess
-from admap.runtime import ModelDir, ModelDirError, open_backend
+from admap.deploy.runtime import ModelDir, ModelDirError, open_backend
 
 from .errors import IMAGE_FORMAT, POINTS_FORMAT, ApiError, frame_field, invalid
 from .images import ImageHeaderError, sniff_image
@@ -191,7 +191,7 @@ class Predictor:
 
     def frame_inputs(self, frame: SensorFrame) -> Prepared:
         """Deploy inputs of a validated frame: ``admap.data.preprocess`` per group of cameras
-        that share a resolution, then ``admap.inputs.validate_inputs``."""
+        that share a resolution, then ``admap.deploy.specs.validate_inputs``."""
         cfg = self.cfg
         groups: dict[tuple[int, int], list[str]] = {}
         for cam in self.camera_names:
@@ -241,7 +241,7 @@ class Predictor:
     def validate(self, inputs: dict) -> None:
         import torch
 
-        from admap.inputs import InputError, validate_inputs
+        from admap.deploy.specs import InputError, validate_inputs
 
         t = {k: torch.from_numpy(v) for k, v in inputs.items()}
         try:

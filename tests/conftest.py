@@ -6,11 +6,11 @@ from pathlib import Path
 import pytest
 import torch
 
-pytest_plugins = ["tests.serve_support"]
+pytest_plugins = ["tests.serve.support"]
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
-REPO = Path(__file__).resolve().parents[1]
+from tests import REPO
 
 
 def _shared_root() -> Path:

@@ -13,11 +13,11 @@ import pytest
 import torch
 
 from admap import PRESETS
-from admap.checkpoint import DEMO_CHECKPOINT, demo_checkpoint, load_model, read_checkpoint
-from admap.model import build_model
-from admap.train import evaluate_model, load_samples, summary
+from admap.modeling.checkpoint import DEMO_CHECKPOINT, demo_checkpoint, load_model, read_checkpoint
+from admap.modeling.model import build_model
+from admap.training.train import evaluate_model, load_samples, summary
 
-REPO = Path(__file__).resolve().parents[1]
+from tests import REPO
 # Unseen frames: training used seed 0 (frames 0-299), its evaluation seed 1000.
 HELD_OUT_SEED, HELD_OUT_FRAMES = 3000, range(8)
 MIN_MAP = 0.12  # measured 0.176 on these frames (held-out seed 1000: 0.126)
@@ -35,7 +35,7 @@ def test_checkpoint_is_small_and_loads_completely(demo):
     assert model.cfg == PRESETS["demo_fusion"]
     assert report.unused == {} and len(report.loaded) == len(model.state_dict())
     record = read_checkpoint(DEMO_CHECKPOINT)["train"]
-    assert record["command"].startswith("python -m admap.train") and record["step"] >= 1000
+    assert record["command"].startswith("python -m admap.training.train") and record["step"] >= 1000
     assert record["history"] and "mAP" in record["history"][-1]
 
 

@@ -15,7 +15,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .frame import CAMERA_NAMES, FrameError, SensorFrame
+from admap.data.frame import CAMERA_NAMES, FrameError, SensorFrame
 
 IMAGENET_MEAN = (123.675, 116.28, 103.53)
 IMAGENET_STD = (58.395, 57.12, 57.375)

@@ -32,7 +32,7 @@ from typing import Optional
 
 import numpy as np
 
-from .frame import CAMERA_NAMES, MapElement, SensorFrame, gt_to_json, rigid_inverse
+from admap.data.frame import CAMERA_NAMES, MapElement, SensorFrame, gt_to_json, rigid_inverse
 
 PC_RANGE = (-15.0, -30.0, 15.0, 30.0)
 IMAGE_HW = (900, 1600)

@@ -6,8 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..data.frame import FrameError
-from .chamfer_ap import THRESHOLDS, evaluate, iter_table, parse_frames
+from admap.data.frame import FrameError
+from admap.eval.chamfer_ap import THRESHOLDS, evaluate, iter_table, parse_frames
 
 
 def _read(path: Path, with_scores: bool, what: str):

@@ -42,7 +42,7 @@ from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from ..data.frame import MAP_CLASSES, FrameError, MapElement
+from admap.data.frame import MAP_CLASSES, FrameError, MapElement
 
 THRESHOLDS = (0.5, 1.0, 1.5)
 NUM_SAMPLE = 100

@@ -196,7 +196,7 @@ def compare(fixture: Fixture, produced: dict[str, np.ndarray]) -> list[Compariso
 
 def run_fixture(path: str | Path) -> tuple[Fixture, list[Comparison]]:
     """Load a fixture, run our matching module and compare every output."""
-    from . import runners  # noqa: F401  (registers the runners)
+    from admap.golden import runners  # noqa: F401  (registers the runners)
 
     fixture = Fixture.load(path)
     cls = fixture.meta["official_class"]

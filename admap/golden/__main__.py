@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import FixtureError, run_fixture
+from admap.golden import FixtureError, run_fixture
 
 
 def _fixture_dirs(paths: list[str]) -> list[Path]:

@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from admap.depthnet import DepthNet
+from admap.modeling.camera.depthnet import DepthNet
 from admap.golden import Fixture, FixtureError, load_strict, register
-from admap.lss import LSSTransform
+from admap.modeling.camera.lss import LSSTransform
 
 
 def _dcn_layer(net: DepthNet):
-    from admap.deform_conv import DeformConv2dPack
+    from admap.modeling.camera.deform_conv import DeformConv2dPack
 
     for m in net.depth_conv:
         if isinstance(m, DeformConv2dPack):

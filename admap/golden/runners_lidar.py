@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import Fixture, load_strict, register
-from ..lidar_branch import LidarBranch
-from ..voxelize import voxel_mean
+from admap.golden import Fixture, load_strict, register
+from admap.modeling.lidar.branch import LidarBranch
+from admap.modeling.lidar.voxelize import voxel_mean
 
 
 @register("SparseEncoder")

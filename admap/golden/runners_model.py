@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import Fixture, FixtureError, align_topk, register
+from admap.golden import Fixture, FixtureError, align_topk, register
 
 
 def _c16(name: str, t: torch.Tensor) -> dict[str, np.ndarray]:
@@ -13,9 +13,9 @@ def _c16(name: str, t: torch.Tensor) -> dict[str, np.ndarray]:
 
 @register("MapTR")
 def run_maptr(fx: Fixture) -> dict[str, np.ndarray]:
-    from ..checkpoint import load_checkpoint
-    from ..model import ADMap
-    from ..official_config import config_from_official
+    from admap.modeling.checkpoint import load_checkpoint
+    from admap.modeling.model import ADMap
+    from admap.config.official import config_from_official
 
     cfg_file = fx.path / "config.py"
     if not cfg_file.exists():

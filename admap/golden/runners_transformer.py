@@ -10,15 +10,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from admap.checkpoint import DEAD_HEAD_PREFIXES
-from admap.coder import MapTRNMSFreeCoder
-from admap.decoder import MapTRDecoder, decoder_kwargs_from_config
-from admap.deformable_attention import CustomMSDeformableAttention, as_spatial_shapes
-from admap.fuser import ConvFuser
+from admap.modeling.checkpoint import DEAD_HEAD_PREFIXES
+from admap.modeling.transformer.coder import MapTRNMSFreeCoder
+from admap.modeling.transformer.decoder import MapTRDecoder, decoder_kwargs_from_config
+from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, as_spatial_shapes
+from admap.modeling.fuser import ConvFuser
 from admap.golden import Fixture, FixtureError, align_topk, load_strict, register
-from admap.head import MapTRHead, reg_branch
-from admap.instance_attention import CustomInstanceSelfAttention
-from admap.neck import FastPN
+from admap.modeling.transformer.head import MapTRHead, reg_branch
+from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
+from admap.modeling.transformer.neck import FastPN
 
 DECODED = ("bboxes", "scores", "labels", "pts")
 

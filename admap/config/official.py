@@ -1,0 +1,393 @@
+"""Read the research code's Python config files without executing them.
+
+The published configs are plain module-level assignments of literals, names, arithmetic
+and ``dict(...)`` calls. :func:`parse_config_text` evaluates exactly that subset with
+:mod:`ast` (any other construct becomes an opaque value that only fails when the model
+dict actually depends on it); :func:`config_from_official` maps the ``model`` dict onto
+:class:`~admap.config.presets.ADMapConfig` and rejects settings this package does not implement.
+"""
+from __future__ import annotations
+
+import ast
+import operator
+from pathlib import Path
+from typing import Any
+
+from admap.config.presets import AV2_CAMERAS, MAP_CLASSES, NUSCENES_CAMERAS, ADMapConfig, padded_size
+
+
+class UnsupportedConfigError(ValueError):
+    """The official config asks for something admap does not implement (or cannot read)."""
+
+
+class _Opaque:
+    """A value the safe evaluator could not compute; fails only when used."""
+
+    def __init__(self, why: str):
+        self.why = why
+
+    def __repr__(self):
+        return f"<unevaluated: {self.why}>"
+
+
+_BINOPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+           ast.Div: operator.truediv, ast.FloorDiv: operator.floordiv, ast.Mod: operator.mod,
+           ast.Pow: operator.pow}
+_UNOPS = {ast.USub: operator.neg, ast.UAdd: operator.pos, ast.Not: operator.not_}
+_CMPOPS = {ast.Eq: operator.eq, ast.NotEq: operator.ne, ast.Lt: operator.lt, ast.LtE: operator.le,
+           ast.Gt: operator.gt, ast.GtE: operator.ge}
+_CALLS = {"dict": dict, "list": list, "tuple": tuple, "len": len, "int": int, "float": float,
+          "min": min, "max": max, "sum": sum, "abs": abs, "round": round}
+
+
+class _Evaluator:
+    def __init__(self, env: dict[str, Any]):
+        self.env = env
+
+    def __call__(self, node: ast.AST) -> Any:
+        method = getattr(self, f"_{type(node).__name__}", None)
+        if method is None:
+            raise UnsupportedConfigError(f"line {getattr(node, 'lineno', '?')}: "
+                                         f"{type(node).__name__} is not allowed in a config")
+        value = method(node)
+        if isinstance(value, _Opaque):
+            raise UnsupportedConfigError(f"line {getattr(node, 'lineno', '?')}: uses {value!r}")
+        return value
+
+    def _Constant(self, n):
+        return n.value
+
+    def _Name(self, n):
+        if n.id in ("True", "False", "None"):
+            return {"True": True, "False": False, "None": None}[n.id]
+        if n.id not in self.env:
+            raise UnsupportedConfigError(f"line {n.lineno}: name {n.id!r} is not defined")
+        return self.env[n.id]
+
+    def _List(self, n):
+        return [self(e) for e in n.elts]
+
+    def _Tuple(self, n):
+        return tuple(self(e) for e in n.elts)
+
+    def _Dict(self, n):
+        out = {}
+        for k, v in zip(n.keys, n.values):
+            if k is None:
+                out.update(self(v))
+            else:
+                out[self(k)] = self(v)
+        return out
+
+    def _BinOp(self, n):
+        op = _BINOPS.get(type(n.op))
+        if op is None:
+            raise UnsupportedConfigError(f"line {n.lineno}: operator {type(n.op).__name__} not allowed")
+        return op(self(n.left), self(n.right))
+
+    def _UnaryOp(self, n):
+        op = _UNOPS.get(type(n.op))
+        if op is None:
+            raise UnsupportedConfigError(f"line {n.lineno}: operator {type(n.op).__name__} not allowed")
+        return op(self(n.operand))
+
+    def _Compare(self, n):
+        left = self(n.left)
+        for op, comp in zip(n.ops, n.comparators):
+            fn = _CMPOPS.get(type(op))
+            if fn is None:
+                raise UnsupportedConfigError(f"line {n.lineno}: comparison not allowed")
+            right = self(comp)
+            if not fn(left, right):
+                return False
+            left = right
+        return True
+
+    def _BoolOp(self, n):
+        values = [self(v) for v in n.values]
+        return all(values) if isinstance(n.op, ast.And) else any(values)
+
+    def _IfExp(self, n):
+        return self(n.body) if self(n.test) else self(n.orelse)
+
+    def _Subscript(self, n):
+        return self(n.value)[self(n.slice)]
+
+    def _Slice(self, n):
+        return slice(*(self(x) if x is not None else None for x in (n.lower, n.upper, n.step)))
+
+    def _Call(self, n):
+        if not isinstance(n.func, ast.Name) or n.func.id not in _CALLS:
+            name = ast.unparse(n.func)
+            raise UnsupportedConfigError(f"line {n.lineno}: call to {name}() is not allowed")
+        args = [self(a) for a in n.args]
+        kwargs = {}
+        for kw in n.keywords:
+            if kw.arg is None:
+                kwargs.update(self(kw.value))
+            else:
+                kwargs[kw.arg] = self(kw.value)
+        return _CALLS[n.func.id](*args, **kwargs)
+
+
+def parse_config_text(text: str) -> dict[str, Any]:
+    """Module-level names of an mmcv-style config, evaluated without executing code."""
+    try:
+        tree = ast.parse(text)
+    except SyntaxError as exc:
+        raise UnsupportedConfigError(f"config is not valid Python: {exc}") from None
+    env: dict[str, Any] = {}
+    ev = _Evaluator(env)
+    for stmt in tree.body:
+        if isinstance(stmt, ast.Assign):
+            try:
+                value = ev(stmt.value)
+            except (UnsupportedConfigError, TypeError, KeyError, IndexError, ZeroDivisionError) as exc:
+                value = _Opaque(str(exc))
+            for target in stmt.targets:
+                _bind(env, target, value)
+        elif isinstance(stmt, (ast.Import, ast.ImportFrom)):
+            for alias in stmt.names:
+                env[(alias.asname or alias.name).split(".")[0]] = _Opaque(f"import {alias.name}")
+        elif isinstance(stmt, (ast.FunctionDef, ast.ClassDef, ast.AsyncFunctionDef)):
+            env[stmt.name] = _Opaque(f"definition of {stmt.name}")
+        elif isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant):
+            continue
+        else:
+            for name in _assigned_names(stmt):
+                env[name] = _Opaque(f"line {stmt.lineno}: {type(stmt).__name__} statement")
+    return env
+
+
+def _bind(env: dict, target: ast.AST, value: Any) -> None:
+    if isinstance(target, ast.Name):
+        env[target.id] = value
+    elif isinstance(target, (ast.Tuple, ast.List)):
+        if isinstance(value, _Opaque):
+            for t in target.elts:
+                _bind(env, t, value)
+        else:
+            for t, v in zip(target.elts, value):
+                _bind(env, t, v)
+
+
+def _assigned_names(stmt: ast.AST) -> list[str]:
+    return [n.id for n in ast.walk(stmt) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)]
+
+
+def _need(d: Any, key: str, where: str) -> Any:
+    if isinstance(d, _Opaque):
+        raise UnsupportedConfigError(f"{where} could not be evaluated: {d.why}")
+    if not isinstance(d, dict) or key not in d:
+        raise UnsupportedConfigError(f"{where}.{key} is missing")
+    v = d[key]
+    if isinstance(v, _Opaque):
+        raise UnsupportedConfigError(f"{where}.{key} could not be evaluated: {v.why}")
+    return v
+
+
+def _expect(value: Any, allowed: tuple, what: str) -> None:
+    if value not in allowed:
+        raise UnsupportedConfigError(f"{what}={value!r} is not supported (supported: {list(allowed)})")
+
+
+def _tuplify(v):
+    return tuple(_tuplify(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+def _find_transform(pipeline: Any, type_name: str) -> dict | None:
+    if not isinstance(pipeline, list):
+        return None
+    for t in pipeline:
+        if isinstance(t, dict):
+            if t.get("type") == type_name:
+                return t
+            inner = _find_transform(t.get("transforms"), type_name)
+            if inner is not None:
+                return inner
+    return None
+
+
+def _image_settings(env: dict, num_cams: int, overrides: dict) -> dict:
+    av2 = num_cams == 7 or "AV2" in str(env.get("dataset_type", ""))
+    pipeline = env.get("test_pipeline")
+    scale_t = _find_transform(pipeline, "RandomScaleImageMultiViewImage")
+    scale = float(scale_t["scales"][0]) if scale_t else (0.3 if av2 else 0.5)
+    if av2:
+        source = (2048, 2048)
+    else:
+        flip = _find_transform(pipeline, "MultiScaleFlipAug3D")
+        w, h = flip["img_scale"] if flip and "img_scale" in flip else (1600, 900)
+        source = (int(h), int(w))
+    pad = _find_transform(pipeline, "PadMultiViewImage")
+    divisor = int(pad.get("size_divisor", 32)) if pad else 32
+    source = tuple(overrides.pop("source_image_size", source))
+    scale = float(overrides.pop("image_scale", scale))
+    out = dict(source_image_size=source, image_scale=scale,
+               image_size=tuple(overrides.pop("image_size", padded_size(source, scale, divisor))),
+               camera_names=AV2_CAMERAS if av2 else NUSCENES_CAMERAS)
+    norm = env.get("img_norm_cfg")
+    if isinstance(norm, dict):
+        if not norm.get("to_rgb", True):
+            raise UnsupportedConfigError("img_norm_cfg.to_rgb=False is not supported (the model expects RGB)")
+        out["img_mean"] = tuple(float(x) for x in norm["mean"])
+        out["img_std"] = tuple(float(x) for x in norm["std"])
+    return out
+
+
+def config_from_official(path_or_text: str | Path, name: str | None = None,
+                         **overrides) -> ADMapConfig:
+    """Map an official ADMap/MapTR config file (path or text) onto :class:`ADMapConfig`.
+
+    ``overrides`` replace fields after mapping (e.g. ``image_size`` when the config has
+    no test pipeline).
+    """
+    text, stem = _read(path_or_text)
+    env = parse_config_text(text)
+    model = _need(env, "model", "config")
+    _expect(model.get("type"), ("MapTR",), "model.type")
+    modality = {"fusion": "fusion", "vision": "camera"}.get(model.get("modality", "vision"))
+    if modality is None:
+        raise UnsupportedConfigError(f"model.modality={model.get('modality')!r} is not supported "
+                                     "(supported: ['fusion', 'vision'])")
+
+    bb = _need(model, "img_backbone", "model")
+    _expect(bb.get("type"), ("ResNet",), "model.img_backbone.type")
+    _expect(bb.get("depth"), (18, 34, 50, 101, 152), "model.img_backbone.depth")
+    _expect(tuple(bb.get("out_indices", (3,))), ((3,),), "model.img_backbone.out_indices")
+    _expect(bb.get("style", "pytorch"), ("pytorch",), "model.img_backbone.style")
+    if bb.get("dcn") is not None:
+        raise UnsupportedConfigError("model.img_backbone.dcn is not supported")
+    neck = _need(model, "img_neck", "model")
+    _expect(neck.get("type"), ("FPN",), "model.img_neck.type")
+    _expect(neck.get("num_outs", 1), (1,), "model.img_neck.num_outs")
+
+    head = _need(model, "pts_bbox_head", "model")
+    _expect(head.get("type"), ("MapTRHead",), "model.pts_bbox_head.type")
+    _expect(head.get("use_fast_perception_neck", False), (True,),
+            "model.pts_bbox_head.use_fast_perception_neck")
+    _expect(head.get("num_vec_one2many", 0), (0,), "model.pts_bbox_head.num_vec_one2many")
+    _expect(head.get("query_embed_type", "instance_pts"), ("instance_pts",),
+            "model.pts_bbox_head.query_embed_type")
+    _expect(head.get("with_box_refine", True), (True,), "model.pts_bbox_head.with_box_refine")
+    _expect(head.get("as_two_stage", False), (False,), "model.pts_bbox_head.as_two_stage")
+    if (head.get("aux_seg") or {}).get("use_aux_seg", False):
+        raise UnsupportedConfigError("model.pts_bbox_head.aux_seg.use_aux_seg=True is not supported")
+    if (head.get("z_cfg") or {}).get("pred_z_flag", False):
+        raise UnsupportedConfigError("model.pts_bbox_head.z_cfg.pred_z_flag=True (3-D points) is not supported")
+
+    tr = _need(head, "transformer", "model.pts_bbox_head")
+    _expect(tr.get("type"), ("MapTRPerceptionTransformer",), "transformer.type")
+    embed = int(_need(tr, "embed_dims", "transformer"))
+    enc = _need(tr, "encoder", "transformer")
+    _expect(enc.get("type"), ("LSSTransform",), "transformer.encoder.type")
+    dec = _need(tr, "decoder", "transformer")
+    _expect(dec.get("type"), ("MapTRDecoder",), "transformer.decoder.type")
+    layer = _need(dec, "transformerlayers", "transformer.decoder")
+    order = tuple(layer.get("operation_order", ()))
+    _expect(order, (("self_attn", "norm", "cross_attn", "norm", "self_attn", "norm", "ffn", "norm"),),
+            "transformer.decoder.transformerlayers.operation_order")
+    attn = layer.get("attn_cfgs") or []
+    _expect(tuple(a.get("type") for a in attn),
+            (("MultiheadAttention", "CustomMSDeformableAttention", "CustomInstanceSelfAttention"),),
+            "transformer.decoder.transformerlayers.attn_cfgs types")
+    _expect(attn[1].get("num_levels", 4), (1,), "CustomMSDeformableAttention.num_levels")
+    num_vec = int(_need(head, "num_vec_one2one", "model.pts_bbox_head"))
+    if attn[2].get("num_instance", num_vec) != num_vec:
+        raise UnsupportedConfigError("CustomInstanceSelfAttention.num_instance must equal num_vec_one2one")
+    ffn = layer.get("ffn_cfgs") or {}
+    ffn_dims = int(layer.get("feedforward_channels", ffn.get("feedforward_channels", 1024)))
+    fpn = _need(model, "pts_bbox_head", "model")["neck"]
+    _expect(fpn.get("type"), ("FastPN",), "model.pts_bbox_head.neck.type")
+    coder = _need(head, "bbox_coder", "model.pts_bbox_head")
+    num_cams = int(tr.get("num_cams", 6))
+
+    map_classes = env.get("map_classes", MAP_CLASSES)
+    num_classes = int(_need(head, "num_classes", "model.pts_bbox_head"))
+    if isinstance(map_classes, _Opaque) or len(map_classes) != num_classes:
+        map_classes = MAP_CLASSES[:num_classes] if num_classes <= 3 else \
+            tuple(f"class_{i}" for i in range(num_classes))
+
+    def w(key, default):
+        v = head.get(key)
+        return float(v.get("loss_weight", default)) if isinstance(v, dict) else default
+
+    fields: dict[str, Any] = dict(
+        name=name or stem, modality=modality, class_names=tuple(map_classes),
+        resnet_depth=int(bb["depth"]), resnet_base_channels=int(bb.get("base_channels", 64)), embed_dims=embed,
+        feat_down_sample=int(enc.get("feat_down_sample", 32)),
+        pc_range=_tuplify([float(x) for x in _need(enc, "pc_range", "transformer.encoder")]),
+        lss_voxel_size=_tuplify([float(x) for x in _need(enc, "voxel_size", "transformer.encoder")]),
+        dbound=_tuplify([float(x) for x in _need(enc, "dbound", "transformer.encoder")]),
+        lss_downsample=int(enc.get("downsample", 1)),
+        bev_h=int(_need(head, "bev_h", "model.pts_bbox_head")),
+        bev_w=int(_need(head, "bev_w", "model.pts_bbox_head")),
+        mpn_out_channels=_tuplify(fpn["out_channels"]), mpn_layer_nums=_tuplify(fpn["layer_nums"]),
+        mpn_layer_strides=_tuplify(fpn["layer_strides"]), mpn_test_mode=bool(fpn.get("test_mode", False)),
+        num_heads=int(attn[0].get("num_heads", 8)), ffn_dims=ffn_dims,
+        num_decoder_layers=int(_need(dec, "num_layers", "transformer.decoder")),
+        num_vec=num_vec, num_pts=int(head.get("num_pts_per_vec", 20)),
+        msda_points=int(attn[1].get("num_points", 4)), dropout=float(attn[0].get("dropout", 0.1)),
+        post_center_range=_tuplify([float(x) for x in _need(coder, "post_center_range", "bbox_coder")]),
+        max_num=int(coder.get("max_num", 100)),
+        loss_cls_weight=w("loss_cls", 2.0), loss_pts_weight=w("loss_pts", 5.0),
+        loss_dir_weight=w("loss_dir", 0.005), loss_vddl_weight=w("loss_diff_pts", 1.0),
+    )
+    if int(head.get("in_channels", embed)) != embed or int(fpn.get("in_channels", embed)) != embed:
+        raise UnsupportedConfigError("pts_bbox_head.in_channels and neck.in_channels must equal embed_dims")
+    if int(neck.get("out_channels", embed)) != embed:
+        raise UnsupportedConfigError("img_neck.out_channels must equal transformer.embed_dims")
+    if modality == "fusion":
+        fields.update(_lidar_fields(model, tr))
+    fields.update(_image_settings(env, num_cams, overrides))
+    if len(fields["camera_names"]) != num_cams:
+        fields["camera_names"] = tuple(f"CAM_{i}" for i in range(num_cams))
+    fields.update(overrides)
+    try:
+        cfg = ADMapConfig(**fields)
+    except (TypeError, ValueError) as exc:
+        raise UnsupportedConfigError(f"inconsistent config: {exc}") from None
+    if cfg.fusion:
+        fuser_in = _tuplify(tr["fuser"].get("in_channels", ()))
+        if fuser_in != (embed, cfg.lidar_bev_channels):
+            raise UnsupportedConfigError(
+                f"transformer.fuser.in_channels={list(fuser_in)} must be [embed_dims, lidar BEV channels] = "
+                f"[{embed}, {cfg.lidar_bev_channels}]")
+    return cfg
+
+
+def _lidar_fields(model: dict, tr: dict) -> dict:
+    le = _need(model, "lidar_encoder", "model")
+    vox = _need(le, "voxelize", "model.lidar_encoder")
+    if vox.get("max_num_points", -1) <= 0:
+        raise UnsupportedConfigError("dynamic voxelization (max_num_points <= 0) is not supported")
+    enc = _need(le, "backbone", "model.lidar_encoder")
+    _expect(enc.get("type"), ("SparseEncoder",), "lidar_encoder.backbone.type")
+    _expect(enc.get("block_type", "conv_module"), ("basicblock",), "lidar_encoder.backbone.block_type")
+    _expect(tuple(enc.get("order", ("conv", "norm", "act"))), (("conv", "norm", "act"),),
+            "lidar_encoder.backbone.order")
+    mv = vox.get("max_voxels", 20000)
+    mv = (int(mv), int(mv)) if isinstance(mv, (int, float)) else (int(mv[0]), int(mv[1]))
+    out = dict(
+        lidar_range=_tuplify([float(x) for x in vox["point_cloud_range"]]),
+        lidar_voxel_size=_tuplify([float(x) for x in vox["voxel_size"]]),
+        lidar_in_channels=int(enc["in_channels"]), max_points_per_voxel=int(vox["max_num_points"]),
+        max_voxels=mv, sparse_shape=_tuplify(enc["sparse_shape"]),
+        sparse_base_channels=int(enc.get("base_channels", 16)),
+        sparse_output_channels=int(enc.get("output_channels", 128)),
+        sparse_encoder_channels=_tuplify(enc["encoder_channels"]),
+        sparse_encoder_paddings=_tuplify(enc["encoder_paddings"]),
+    )
+    fuser = _need(tr, "fuser", "transformer")
+    _expect(fuser.get("type"), ("ConvFuser",), "transformer.fuser.type")
+    return out
+
+
+def _read(path_or_text: str | Path) -> tuple[str, str]:
+    if isinstance(path_or_text, Path) or ("\n" not in str(path_or_text) and
+                                          str(path_or_text).endswith(".py")):
+        p = Path(path_or_text)
+        if not p.exists():
+            raise FileNotFoundError(f"config file not found: {p}")
+        return p.read_text(), p.stem
+    return str(path_or_text), "official"

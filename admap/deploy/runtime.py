@@ -1,0 +1,173 @@
+"""Runtime backends over an exported model directory: ONNX Runtime, TorchScript, eager.
+
+Every backend takes the deploy inputs as a dict of numpy arrays (names and shapes of
+``manifest['inputs']``) and returns the outputs as a dict of numpy arrays, so the service
+and the benchmarks can swap them freely. Opening a directory verifies its manifest and the
+sha256 of every file it lists; nothing from the directory is unpickled.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+
+
+class ModelDirError(RuntimeError):
+    """The model directory is missing, incomplete or does not match its manifest."""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class ModelDir:
+    path: Path
+    manifest: dict
+
+    @classmethod
+    def open(cls, path: str | Path, verify: bool = True) -> "ModelDir":
+        path = Path(path)
+        mpath = path / MANIFEST
+        if not path.is_dir():
+            raise ModelDirError(f"model directory not found: {path}")
+        if not mpath.is_file():
+            raise ModelDirError(f"{path}: no {MANIFEST}; not an exported admap model directory "
+                                "(make one with export/to_onnx.py)")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ModelDirError(f"{mpath}: not valid JSON ({exc})") from None
+        if manifest.get("format") != "admap-model":
+            raise ModelDirError(f"{mpath}: format {manifest.get('format')!r} is not 'admap-model'")
+        for key in ("inputs", "outputs", "files", "config", "class_names", "camera_names", "onnx"):
+            if key not in manifest:
+                raise ModelDirError(f"{mpath}: missing {key!r}")
+        md = cls(path, manifest)
+        if verify:
+            md.verify()
+        return md
+
+    def verify(self) -> None:
+        for name, info in self.manifest["files"].items():
+            f = self.path / name
+            if not f.is_file():
+                raise ModelDirError(f"{self.path}: {name} listed in the manifest is missing")
+            if sha256_file(f) != info.get("sha256"):
+                raise ModelDirError(f"{self.path}: {name} does not match its sha256 in the manifest "
+                                    "(modified or from another export)")
+
+    def file(self, key: str) -> Path:
+        return self.path / self.manifest[key]["file"]
+
+    @property
+    def input_names(self) -> list[str]:
+        return [s["name"] for s in self.manifest["inputs"]]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [s["name"] for s in self.manifest["outputs"]]
+
+
+def _threads(threads: int | None) -> int:
+    return threads or int(os.environ.get("ADMAP_THREADS", 0)) or (os.cpu_count() or 1)
+
+
+class OrtBackend:
+    """ONNX Runtime, CPU provider, all graph optimisations on.
+
+    ``spin=False`` stops the intra-op threads from busy-waiting after a run, so that work
+    done between runs (other backends timed side by side) gets the cores."""
+
+    name = "ort"
+
+    def __init__(self, model_dir: ModelDir, threads: int | None = None, spin: bool = True):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.intra_op_num_threads = _threads(threads)
+        so.inter_op_num_threads = 1
+        if not spin:
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(str(model_dir.file("onnx")), so, providers=["CPUExecutionProvider"])
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = self.session.run(None, {k: np.ascontiguousarray(inputs[k]) for k in self.input_names})
+        return dict(zip(self.output_names, out))
+
+
+class TorchBackend:
+    """Shared numpy-in/numpy-out wrapper: subclasses set the names and implement ``_call``."""
+
+    input_names: list[str]
+    output_names: list[str]
+
+    def _call(self, *args):
+        raise NotImplementedError
+
+    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        import torch
+
+        args = [torch.from_numpy(np.ascontiguousarray(inputs[k])) for k in self.input_names]
+        with torch.inference_mode():
+            out = self._call(*args)
+        return {k: v.numpy() for k, v in zip(self.output_names, out)}
+
+
+class TorchScriptBackend(TorchBackend):
+    """The exported ``model.ts``; needs only torch."""
+
+    name = "ts"
+
+    def __init__(self, model_dir: ModelDir, threads: int | None = None):
+        import torch
+
+        torch.set_num_threads(_threads(threads))
+        self.module = torch.jit.load(str(model_dir.file("torchscript")), map_location="cpu").eval()
+        self.input_names, self.output_names = model_dir.input_names, model_dir.output_names
+
+    def _call(self, *args):
+        return self.module(*args)
+
+
+class EagerBackend(TorchBackend):
+    """The admap PyTorch model itself (stripped deploy model unless given otherwise)."""
+
+    name = "torch"
+
+    def __init__(self, model, threads: int | None = None):
+        import torch
+
+        from admap.deploy.strip import DeployModule
+
+        torch.set_num_threads(_threads(threads))
+        self.module = DeployModule(model).eval()
+        self.input_names, self.output_names = self.module.input_names, self.module.output_names
+
+    def _call(self, *args):
+        return self.module(*args)
+
+
+BACKENDS = {"ort": OrtBackend, "ts": TorchScriptBackend}
+
+
+def open_backend(model_dir: str | Path | ModelDir, backend: str = "ort", threads: int | None = None):
+    """A backend over an exported model directory (hashes verified)."""
+    md = model_dir if isinstance(model_dir, ModelDir) else ModelDir.open(model_dir)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {backend!r}")
+    return BACKENDS[backend](md, threads)

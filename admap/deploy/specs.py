@@ -1,0 +1,129 @@
+"""The deploy inputs and outputs: names, shapes, dtypes, meaning, and their validation.
+
+One source of truth for the eager model, the exporter's manifest and the service.
+Validation runs in Python before the graph (never inside it) and raises
+:class:`InputError` naming the input and the expected form.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from admap.config.presets import ADMapConfig
+
+
+class InputError(ValueError):
+    """A deploy input has the wrong shape, dtype or values."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(f"{name}: {message}")
+        self.field = name
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    name: str
+    shape: tuple  # ints, or strings for dynamic / alternative dimensions
+    dtype: str
+    meaning: str
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype, "meaning": self.meaning}
+
+
+def input_specs(cfg: ADMapConfig) -> list[TensorSpec]:
+    n, (h, w) = cfg.num_cams, cfg.image_size
+    specs = [
+        TensorSpec("img", (1, n, 3, h, w), "float32",
+                   "camera images resized and padded to the network size, RGB, normalised "
+                   "with (x - mean) / std; cameras in config.camera_names order"),
+        TensorSpec("camera2ego", (1, n, 4, 4), "float32", "camera-to-ego rigid transform per camera"),
+        TensorSpec("camera_intrinsics", (1, n, 4, 4), "float32",
+                   "pinhole intrinsics K in the top-left 3x3 (a (1, N, 3, 3) tensor is accepted in eager mode)"),
+        TensorSpec("img_aug_matrix", (1, n, 4, 4), "float32",
+                   "image augmentation applied to the raw image: resize then crop; "
+                   "[:3,:3] = post-rotation/scale, [:3,3] = post-translation"),
+        TensorSpec("lidar2ego", (1, 4, 4), "float32", "lidar-to-ego rigid transform"),
+    ]
+    if cfg.fusion:
+        specs.append(TensorSpec("points", ("num_points", cfg.lidar_in_channels), "float32",
+                                "raw lidar points in the lidar frame: x, y, z, intensity, time lag"
+                                if cfg.lidar_in_channels == 5 else "raw lidar points in the lidar frame"))
+    return specs
+
+
+def output_specs(cfg: ADMapConfig) -> list[TensorSpec]:
+    k, q, p, c = cfg.max_num, cfg.num_vec, cfg.num_pts, cfg.num_classes
+    return [
+        TensorSpec("scores", (1, k), "float32", "sigmoid score of each decoded element, descending"),
+        TensorSpec("labels", (1, k), "int64", "class index into config.class_names"),
+        TensorSpec("pts", (1, k, p, 2), "float32", "element polylines (x, y) in metres, lidar frame"),
+        TensorSpec("cls_logits", (1, q, c), "float32", "raw classification logits of the final branch"),
+        TensorSpec("pts_norm", (1, q, p, 2), "float32", "final-branch points normalised to [0, 1] over pc_range"),
+    ]
+
+
+_RIGID_TOL = 1e-3
+
+
+def _check(name: str, t, shape: tuple, allow_3x3: bool = False) -> torch.Tensor:
+    if not isinstance(t, torch.Tensor):
+        raise InputError(name, f"expected a torch.Tensor, got {type(t).__name__}")
+    if t.dtype != torch.float32:
+        raise InputError(name, f"expected dtype float32, got {str(t.dtype).replace('torch.', '')}")
+    want = [tuple(shape)]
+    if allow_3x3:
+        want.append(tuple(shape[:-2]) + (3, 3))
+    if tuple(t.shape) not in want:
+        raise InputError(name, f"expected shape {' or '.join(str(w) for w in want)}, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise InputError(name, "contains NaN or inf")
+    return t
+
+
+def _check_rigid(name: str, m: torch.Tensor) -> None:
+    r = m[..., :3, :3].double()
+    eye = torch.eye(3, dtype=torch.float64)
+    if float((r @ r.transpose(-1, -2) - eye).abs().max()) > _RIGID_TOL or \
+            float((torch.linalg.det(r) - 1).abs().max()) > _RIGID_TOL:
+        raise InputError(name, "expected a rigid transform: [:3,:3] must be a rotation (R R^T = I, det = 1)")
+    bottom = m[..., 3, :].double()
+    if float((bottom - torch.tensor([0, 0, 0, 1.0], dtype=torch.float64)).abs().max()) > 1e-6:
+        raise InputError(name, "expected the last row of a 4x4 transform to be [0, 0, 0, 1]")
+
+
+def validate_inputs(cfg: ADMapConfig, img, camera2ego, camera_intrinsics, img_aug_matrix,
+                    lidar2ego, points=None) -> None:
+    """Raise :class:`InputError` unless the inputs match :func:`input_specs`."""
+    n, (h, w) = cfg.num_cams, cfg.image_size
+    if isinstance(img, torch.Tensor) and img.dim() == 5 and img.shape[0] == 1 and img.shape[1] != n:
+        raise InputError("img", f"expected {n} cameras ({', '.join(cfg.camera_names)}), got {img.shape[1]}")
+    if isinstance(img, torch.Tensor) and img.dim() == 5 and tuple(img.shape[-2:]) != (h, w):
+        raise InputError("img", f"expected images of {h}x{w} (config {cfg.name!r}), got "
+                                f"{img.shape[-2]}x{img.shape[-1]}; resize and pad them first")
+    _check("img", img, (1, n, 3, h, w))
+    _check("camera2ego", camera2ego, (1, n, 4, 4))
+    _check_rigid("camera2ego", camera2ego)
+    k = _check("camera_intrinsics", camera_intrinsics, (1, n, 4, 4), allow_3x3=True)
+    det = torch.linalg.det(k[..., :3, :3].double())
+    if bool((det.abs() < 1e-9).any()):
+        raise InputError("camera_intrinsics", "intrinsics K (top-left 3x3) must be invertible")
+    aug = _check("img_aug_matrix", img_aug_matrix, (1, n, 4, 4))
+    if bool((torch.linalg.det(aug[..., :3, :3].double()).abs() < 1e-9).any()):
+        raise InputError("img_aug_matrix", "post-rotation [:3,:3] must be invertible")
+    _check("lidar2ego", lidar2ego, (1, 4, 4))
+    _check_rigid("lidar2ego", lidar2ego)
+    if cfg.fusion:
+        if points is None:
+            raise InputError("points", f"fusion model needs points of shape (N, {cfg.lidar_in_channels})")
+        if not isinstance(points, torch.Tensor):
+            raise InputError("points", f"expected a torch.Tensor, got {type(points).__name__}")
+        if points.dtype != torch.float32:
+            raise InputError("points", f"expected dtype float32, got {str(points.dtype).replace('torch.', '')}")
+        if points.dim() != 2 or points.shape[1] != cfg.lidar_in_channels:
+            raise InputError("points", f"expected shape (N, {cfg.lidar_in_channels}), got {tuple(points.shape)}")
+        if not bool(torch.isfinite(points).all()):
+            raise InputError("points", "contains NaN or inf")
+    elif points is not None:
+        raise InputError("points", "camera-only model takes no points")

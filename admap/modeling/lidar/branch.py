@@ -1,0 +1,39 @@
+"""The lidar branch of the fusion model: hard voxelization, voxel mean, sparse encoder.
+
+Sits at the official key path ``lidar_modal_extractor.``; its parameters live under
+``backbone.*`` (the voxelizer has none), so an official checkpoint loads unchanged.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from admap.modeling.lidar.sparse_encoder import SparseEncoder
+from admap.modeling.lidar.voxelize import Voxelization
+
+
+class LidarBranch(nn.Module):
+    """(N, C) points of one sample -> dense lidar BEV (1, C * Z', X', Y').
+
+    Args:
+        voxelize: official ``Voxelization`` kwargs (max_num_points, point_cloud_range,
+            voxel_size, max_voxels=(train, test)).
+        backbone: official ``SparseEncoder`` kwargs (``type`` is ignored).
+    """
+
+    def __init__(self, voxelize: dict, backbone: dict):
+        super().__init__()
+        self.voxelize = Voxelization(**voxelize)
+        self.backbone = SparseEncoder(**backbone)
+
+    def voxel_features(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,), in (x, y, z)
+        grid order: the kept voxels are the official ones, listed in the order the encoder
+        works in (its output does not depend on the order)."""
+        means, coors, num_points = self.voxelize.means(points, order="grid")
+        coords = torch.cat([torch.zeros_like(coors[:, :1]), coors], dim=1)
+        return means, coords, num_points
+
+    def forward(self, points: Tensor) -> Tensor:
+        feats, coords, _ = self.voxel_features(points)
+        return self.backbone(feats, coords, 1)

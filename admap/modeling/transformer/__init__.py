@@ -1,0 +1,1 @@
+"""admap/modeling/transformer."""

@@ -1,0 +1,155 @@
+"""MapTR/ADMap decoder: one stack of post-norm layers with iterative reference refinement.
+
+Layer order (official ``CustomDetrTransformerDecoderLayer`` on mmcv's BaseTransformerLayer):
+self-attention over all queries -> LN -> deformable cross-attention into the BEV map -> LN
+-> instance interaction attention -> LN -> FFN -> LN. State-dict keys follow mmcv:
+``attentions.{0,1,2}``, ``ffns.0.layers.{0.0,1}``, ``norms.{0..3}``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from admap.modeling.transformer.attention import MultiheadAttention
+from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, SpatialShapes
+from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
+
+
+OPERATION_ORDER = ("self_attn", "norm", "cross_attn", "norm", "self_attn", "norm", "ffn", "norm")
+ATTENTION_TYPES = ("MultiheadAttention", "CustomMSDeformableAttention", "CustomInstanceSelfAttention")
+
+
+def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
+    """mmdet's clamped logit."""
+    x = x.clamp(min=0, max=1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+class FFN(nn.Module):
+    """mmcv FFN with two fcs: x + drop(fc2(drop(relu(fc1(x)))))."""
+
+    def __init__(self, embed_dims: int, feedforward_channels: int, ffn_drop: float = 0.0):
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Sequential(nn.Linear(embed_dims, feedforward_channels), nn.ReLU(inplace=True),
+                          nn.Dropout(ffn_drop)),
+            nn.Linear(feedforward_channels, embed_dims),
+            nn.Dropout(ffn_drop))
+
+    def forward(self, x: Tensor, identity: Tensor | None = None) -> Tensor:
+        return (x if identity is None else identity) + self.layers(x)
+
+
+def _default(value: float | None, fallback: float) -> float:
+    return fallback if value is None else value
+
+
+class DecoderLayer(nn.Module):
+    """One ADMap decoder layer; sequence-first queries (num_vec * num_pts, B, C).
+
+    ``dropout`` is the self-attention's (mmcv ``dropout``: attention weights and output);
+    ``msda_dropout``, ``iia_dropout`` and ``ffn_drop`` default to it.
+    """
+
+    def __init__(self, embed_dims: int = 256, num_heads: int = 8, feedforward_channels: int = 512,
+                 num_vec: int = 50, num_pts: int = 20, num_levels: int = 1, num_points: int = 4,
+                 msda_heads: int | None = None, dropout: float = 0.1,
+                 msda_dropout: float | None = None, iia_dropout: float | None = None,
+                 ffn_drop: float | None = None):
+        super().__init__()
+        self.embed_dims = embed_dims
+        self.attentions = nn.ModuleList([
+            MultiheadAttention(embed_dims, num_heads, dropout=dropout),
+            CustomMSDeformableAttention(embed_dims, msda_heads or num_heads, num_levels,
+                                        num_points, dropout=_default(msda_dropout, dropout)),
+            CustomInstanceSelfAttention(embed_dims, num_heads, num_instance=num_vec,
+                                        num_pts=num_pts, dropout=_default(iia_dropout, dropout)),
+        ])
+        self.ffns = nn.ModuleList([
+            FFN(embed_dims, feedforward_channels, _default(ffn_drop, dropout))])
+        self.norms = nn.ModuleList([nn.LayerNorm(embed_dims) for _ in range(4)])
+
+    def forward(self, query: Tensor, query_pos: Tensor, value: Tensor, reference_points: Tensor,
+                spatial_shapes: SpatialShapes) -> Tensor:
+        """reference_points: (B, Q, num_levels, 2) normalised; value: (sum HW, B, C)."""
+        self_attn, cross_attn, instance_attn = self.attentions
+        query = self.norms[0](self_attn(query, query_pos=query_pos))
+        query = self.norms[1](cross_attn(query, value, reference_points, spatial_shapes,
+                                         query_pos=query_pos))
+        query = self.norms[2](instance_attn(query, query_pos))
+        return self.norms[3](self.ffns[0](query))
+
+
+class MapTRDecoder(nn.Module):
+    """A stack of ``DecoderLayer`` returning every layer's states and reference points.
+
+    After layer ``l`` the reference points become
+    ``sigmoid(reg_branches[l](out) + inverse_sigmoid(ref))``; the next layer gets them detached.
+    """
+
+    def __init__(self, num_layers: int = 6, **layer_kwargs):
+        super().__init__()
+        self.num_layers = num_layers
+        self.layers = nn.ModuleList([DecoderLayer(**layer_kwargs) for _ in range(num_layers)])
+
+    def forward(self, query: Tensor, query_pos: Tensor, value: Tensor, reference_points: Tensor,
+                spatial_shapes: SpatialShapes, reg_branches: Sequence[nn.Module] | None = None,
+                return_points: bool = False):
+        """Run the stack.
+
+        query/query_pos: (Q, B, C); value: (sum HW, B, C); reference_points: (B, Q, 2) in
+        sigmoid space. Returns ``inter_states`` (L, Q, B, C) and ``inter_references``
+        (L, B, Q, 2, detached). With ``return_points`` also the same refined points before the
+        detach, (L, B, Q, 2): they carry the gradient the head's point predictions need.
+        """
+        states, references, points = [], [], []
+        output = query
+        for lid, layer in enumerate(self.layers):
+            output = layer(output, query_pos, value, reference_points[..., None, :2],
+                           spatial_shapes)
+            if reg_branches is not None:
+                delta = reg_branches[lid](output.permute(1, 0, 2))
+                refined = (delta + inverse_sigmoid(reference_points)).sigmoid()
+                points.append(refined)
+                reference_points = refined.detach()
+            states.append(output)
+            references.append(reference_points)
+        inter_states, inter_references = torch.stack(states), torch.stack(references)
+        if not return_points:
+            return inter_states, inter_references
+        if reg_branches is None:
+            raise ValueError("return_points needs reg_branches")
+        return inter_states, inter_references, torch.stack(points)
+
+
+def decoder_kwargs_from_config(cfg: dict) -> dict:
+    """Official ``MapTRDecoder`` config dict -> ``MapTRDecoder`` kwargs; ValueError if unsupported."""
+    layer = cfg["transformerlayers"]
+    if tuple(layer.get("operation_order") or ()) != OPERATION_ORDER:
+        raise ValueError(f"unsupported operation_order {layer.get('operation_order')}")
+    types = tuple(a.get("type") for a in layer["attn_cfgs"])
+    if types != ATTENTION_TYPES:
+        raise ValueError(f"unsupported attention types {types}")
+    mha, msda, iia = layer["attn_cfgs"]
+    ffn = dict(layer.get("ffn_cfgs") or {})
+    if ffn.get("num_fcs", layer.get("ffn_num_fcs", 2)) != 2:
+        raise ValueError("only 2-fc FFNs are supported")
+    if (ffn.get("act_cfg") or {}).get("type", "ReLU") != "ReLU":
+        raise ValueError(f"unsupported FFN activation {ffn['act_cfg']}")
+    if (layer.get("norm_cfg") or {}).get("type", "LN") != "LN":
+        raise ValueError(f"unsupported norm {layer['norm_cfg']}")
+    embed_dims = mha["embed_dims"]
+    if msda.get("embed_dims", 256) != embed_dims or iia["embed_dims"] != embed_dims:
+        raise ValueError("attention widths differ")
+    if iia["num_heads"] != mha["num_heads"]:
+        raise ValueError("IIA and self-attention head counts differ")
+    return dict(num_layers=cfg["num_layers"], embed_dims=embed_dims, num_heads=mha["num_heads"],
+                feedforward_channels=ffn.get("feedforward_channels",
+                                             layer.get("feedforward_channels")),
+                num_vec=iia.get("num_instance", 50), num_pts=iia.get("num_pts", 20),
+                num_levels=msda.get("num_levels", 4), num_points=msda.get("num_points", 4),
+                msda_heads=msda.get("num_heads", 8), dropout=mha.get("dropout", 0.0),
+                msda_dropout=msda.get("dropout", 0.1), iia_dropout=iia.get("dropout", 0.0),
+                ffn_drop=ffn.get("ffn_drop", layer.get("ffn_dropout", 0.0)))

@@ -1,0 +1,10 @@
+"""Training losses of ADMap: focal classification, point L1, direction cosine, VDDL, and the
+criterion that applies them to every decoder stack and layer."""
+from admap.training.losses.criterion import COMPONENTS, MapCriterion, official_stack_weights
+from admap.training.losses.focal import sigmoid_focal_loss
+from admap.training.losses.points import cosine, direction_cosine_loss, points_l1_loss, segment_vectors
+from admap.training.losses.vddl import VDDL_MODES, turning_weights, vddl_loss, vddl_official, vddl_point_terms
+
+__all__ = ["COMPONENTS", "MapCriterion", "official_stack_weights", "sigmoid_focal_loss", "cosine",
+           "direction_cosine_loss", "points_l1_loss", "segment_vectors", "VDDL_MODES", "turning_weights",
+           "vddl_loss", "vddl_official", "vddl_point_terms"]

@@ -1,0 +1,56 @@
+"""benchmarks/fps.py --quick runs end to end and writes every figure (schema, not speed)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests import REPO
+
+
+def test_fps_quick_json_schema(tmp_path, fusion_model):
+    out, png = tmp_path / "fps.json", tmp_path / "fps.png"
+    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "fps.py"), "--quick", "--model", str(fusion_model),
+                          "--iters", "2", "--warmup", "1", "--json", str(out), "--plot", str(png)],
+                         capture_output=True, text=True, timeout=1200, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert r["config"] == "tiny_fusion" and r["iters"] == 2 and r["threads"] >= 1
+    assert set(r["backends"]) == {"torch", "ts", "ort", "official"}
+    for b in r["backends"].values():
+        for kind in ("model", "end_to_end"):
+            s = b[kind]
+            assert s["n"] == 2 and 0 < s["median_ms"] and s["mean_ms"] > 0 and s["p99_ms"] >= s["median_ms"]
+            assert abs(s["fps"] - 1000.0 / s["mean_ms"]) < 1e-6 * s["fps"] + 1e-9
+        assert b["end_to_end"]["mean_ms"] >= b["model"]["mean_ms"]
+        assert b["peak_rss_mb"] and b["peak_rss_mb"] > 50
+    assert r["backends"]["torch"]["model_ratio_to_torch"] == 1.0
+    stages = {s["stage"] for s in r["stages"]}
+    assert {"image backbone+FPN", "DepthNet", "voxelization", "sparse encoder", "MPN"} <= stages
+    assert r["gemm_gflops_per_s"] > 0 and r["total_gflop"] > 0 and r["floor_ms"] > 0
+    assert "torch" in r["machine"] and png.stat().st_size > 10_000
+    assert "Method" in res.stdout and "stage breakdown" in res.stdout
+
+
+def test_lidar_benchmark_json_schema(tmp_path):
+    """benchmarks/lidar.py on one cloud without the ONNX column: both stages timed, the
+    encoder work counted, the matmul yardstick timed among the encoder rounds."""
+    out = tmp_path / "lidar.json"
+    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "lidar.py"), "--no-onnx", "--clouds", "street",
+                          "--repeat", "2", "--json", str(out)], capture_output=True, text=True, timeout=1200, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(out.read_text())["clouds"]["street"]
+    assert r["voxels"] > 20000 and r["points_in_range"] < r["points"]
+    for stage in ("voxelize", "encoder"):
+        row = r["rows"][stage]["ours_torch"]
+        assert len(row["times"]) == 2 and 0 < row["best"] <= row["median"] and "out" not in row
+        assert "ours_ort" not in r["rows"][stage]
+        if "spconv" in r["rows"][stage]:
+            assert r["rows"][stage]["ratio_torch_vs_spconv"]["best"] > 0
+    assert 0 < r["encoder_gflop_useful"] <= r["encoder_gflop_planned"]
+    assert r["encoder_gflop_exported"] <= r["encoder_gflop_planned"] + 1e-9
+    assert r["matmul_gflops"] > 0 and r["encoder_gflops_useful_ours_torch"] > 0
+    assert 0 < r["encoder_floor_ms"] < r["rows"]["encoder"]["ours_torch"]["best"]
+    assert 0 < r["encoder_gemms_only_ms"] and not {"gemms", "matmul"} & set(r["rows"]["encoder"])
+    if "spconv" in r["rows"]["encoder"]:
+        assert r["encoder_target_ms"] == 0.5 * r["rows"]["encoder"]["spconv"]["best"]
+        assert r["encoder_target_matmul_fraction"] > 0

@@ -1,0 +1,133 @@
+"""The whole lidar branch as one ONNX graph (dynamic point count) on stock onnxruntime CPU.
+
+Exported once with 3000 points, then compared with eager PyTorch on other point counts and
+on the awkward cases: duplicate voxels, voxels over the point cap, more occupied voxels than
+the voxel cap, points out of range, non-finite points, no point in range, no point at all.
+"""
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from admap.modeling.lidar.branch import LidarBranch
+from admap.modeling.lidar.voxelize import hard_voxelize
+
+CAP = 150
+VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
+                voxel_size=[0.15, 0.15, 0.2], max_voxels=[90000, CAP])
+BACKBONE = dict(in_channels=5, sparse_shape=[200, 400, 41], output_channels=8, base_channels=4,
+                encoder_channels=[[4, 4, 6], [6, 6, 8], [8, 8, 8], [8, 8]],
+                encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [1, 1, 0]], [0, 0]],
+                block_type="basicblock")
+OUTPUTS = ["voxels", "coors", "num_points", "lidar_bev"]
+
+
+class Exported(torch.nn.Module):
+    """LidarBranch plus its voxelization outputs, so both can be checked from one graph."""
+
+    def __init__(self, branch: LidarBranch):
+        super().__init__()
+        self.branch = branch
+
+    def forward(self, points):
+        voxels, coors, num_points = self.branch.voxelize(points)
+        return voxels, coors, num_points, self.branch(points)
+
+
+def cloud(seed: int, n: int, clusters: int = 30, spread: float = 0.35, outside: float = 0.15):
+    """Clustered points (shared voxels, > 10 points per voxel) + spread + out-of-range."""
+    rng = np.random.default_rng(seed)
+    n_out = int(n * outside)
+    n_spread = int(n * spread)
+    n_clu = n - n_out - n_spread
+    centers = rng.uniform([-14, -29, -4.5], [14, 29, 2.5], (clusters, 3))
+    a = centers[rng.integers(0, clusters, n_clu)] + rng.normal(0, 0.06, (n_clu, 3))
+    b = rng.uniform([-15, -30, -5], [15, 30, 3], (n_spread, 3))
+    c = rng.uniform([-30, -45, -9], [30, 45, 7], (n_out, 3))
+    xyz = np.concatenate([a, b, c])
+    pts = np.concatenate([xyz, rng.uniform(0, 1, (n, 1)), rng.choice([0.0, 0.05, 0.1], (n, 1))], 1)
+    return pts[rng.permutation(n)].astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    branch = LidarBranch(VOXELIZE, BACKBONE)
+    g = torch.Generator().manual_seed(0)
+    for name, t in branch.state_dict().items():
+        if t.dtype.is_floating_point:
+            t.copy_(torch.rand(t.shape, generator=g) + 0.5 if name.endswith("running_var")
+                    else torch.randn(t.shape, generator=g) * (0.4 if t.dim() > 1 else 0.2))
+    model = Exported(branch).eval()
+    path = tmp_path_factory.mktemp("onnx") / "lidar_branch.onnx"
+    example = torch.from_numpy(cloud(0, 3000))
+    torch.onnx.export(model, (example,), str(path), dynamo=True, opset_version=18,
+                      input_names=["points"], output_names=OUTPUTS,
+                      dynamic_shapes={"points": {0: torch.export.Dim("num_points", min=0)}})
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return model, session, onnx.load(str(path))
+
+
+def compare(exported, points: np.ndarray) -> dict:
+    model, session, _ = exported
+    with torch.no_grad():
+        ref = [t.numpy() for t in model(torch.from_numpy(points))]
+    got = session.run(OUTPUTS, {"points": points})
+    errs = {}
+    for name, r, o in zip(OUTPUTS, ref, got):
+        assert o.shape == r.shape, f"{name}: ORT {o.shape} vs torch {r.shape}"
+        if np.issubdtype(r.dtype, np.integer):
+            np.testing.assert_array_equal(o, r, err_msg=name)
+        errs[name] = float(np.abs(o.astype(np.float64) - r).max()) if r.size else 0.0
+        assert errs[name] <= 1e-4, f"{name}: max abs err {errs[name]}"
+    print(f"N={len(points)} M={len(ref[1])}: " + ", ".join(f"{k} {v:.2e}" for k, v in errs.items()))
+    return {"ref": ref, "errs": errs}
+
+
+def test_graph_is_standard_onnx(exported):
+    _, _, proto = exported
+    assert {op.domain for op in proto.opset_import} <= {"", "ai.onnx"}
+    assert all(node.domain in ("", "ai.onnx") for node in proto.graph.node)
+    assert len(proto.graph.input) == 1
+    assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param
+
+
+@pytest.mark.parametrize("seed,n", [(1, 1777), (2, 5000)])
+def test_parity_over_voxel_cap(exported, seed, n):
+    pts = cloud(seed, n)
+    full = hard_voxelize(torch.from_numpy(pts), VOXELIZE["voxel_size"], VOXELIZE["point_cloud_range"],
+                         10, 10**6)
+    assert len(full[1]) > CAP, "the cloud must occupy more voxels than the cap"
+    assert (full[2] > 10).sum() == 0 and (full[2] == 10).any()
+    assert len(torch.unique(full[1], dim=0)) == len(full[1])
+    res = compare(exported, pts)
+    voxels, coors, num_points, bev = res["ref"]
+    assert len(coors) == CAP and (num_points == 10).any() and (num_points > 1).sum() > 10
+    assert np.abs(bev).max() > 0.1
+
+
+def test_parity_under_cap_with_duplicates_and_point_cap(exported):
+    pts = cloud(3, 900, clusters=4, spread=0.02, outside=0.3)
+    res = compare(exported, pts)
+    voxels, coors, num_points, bev = res["ref"]
+    assert 0 < len(coors) < CAP and (num_points == 10).sum() >= 4
+    assert np.count_nonzero(bev) > 0
+
+
+def test_parity_non_finite_points(exported):
+    pts = cloud(4, 1200)
+    pts[::97, 0] = np.nan
+    pts[5::89, 3] = np.inf
+    pts[7::101, 2] = -np.inf
+    res = compare(exported, pts)
+    assert np.isfinite(res["ref"][3]).all()
+
+
+@pytest.mark.parametrize("points", [np.zeros((0, 5), np.float32),
+                                    np.array([[50.0, 0, 0, 1, 0], [0, 0, 9.0, 1, 0]], np.float32)],
+                         ids=["empty", "none_in_range"])
+def test_parity_empty_bev(exported, points):
+    res = compare(exported, points)
+    voxels, coors, num_points, bev = res["ref"]
+    assert voxels.shape == (0, 10, 5) and bev.shape == (1, 16, 25, 50) and not bev.any()

@@ -1,0 +1,93 @@
+"""The full criterion: every stack and layer supervised, weights from the config, VDDL modes."""
+import numpy as np
+import pytest
+import torch
+
+from admap.config.presets import get_config
+from admap.data import MapElement
+from admap.training.losses import COMPONENTS, MapCriterion, official_stack_weights
+from admap.training.targets import build_targets
+
+CFG = get_config("tiny_camera")
+
+
+def fake_outputs(seed=0, s=3, l=2, q=6):
+    g = torch.Generator().manual_seed(seed)
+    cls = torch.randn((s, l, 1, q, 3), generator=g).requires_grad_()
+    pts = torch.rand((s, l, 1, q, 20, 2), generator=g).requires_grad_()
+    return {"all_cls_scores": cls, "all_pts_preds": pts}
+
+
+def targets():
+    gts = [MapElement("divider", np.array([[-10.0, -20.0], [-9.0, 0.0], [-10.0, 20.0]])),
+           MapElement("ped_crossing", np.array([[2.0, 2.0], [8.0, 2.0], [8.0, 6.0], [2.0, 6.0], [2.0, 2.0]]))]
+    return [build_targets(gts, CFG.class_names, CFG.pc_range, 20)]
+
+
+def test_total_is_weighted_sum_over_stacks_and_layers():
+    out = fake_outputs()
+    crit = MapCriterion.from_config(CFG, vddl_mode="paper")
+    res = crit(out, targets())
+    weights = dict(zip(COMPONENTS, (CFG.loss_cls_weight, CFG.loss_pts_weight, CFG.loss_dir_weight,
+                                    CFG.loss_vddl_weight)))
+    assert official_stack_weights(3) == [0.5, 0.5, 1.0]
+    expected = 0.0
+    for s, sw in enumerate([0.5, 0.5, 1.0]):
+        for layer in range(2):
+            comp = crit.layer_loss(out["all_cls_scores"][s, layer], out["all_pts_preds"][s, layer], targets())
+            expected += sw * sum(weights[k] * comp[k].item() for k in COMPONENTS)
+            assert float(comp["num_pos"]) == 2
+            assert all(comp[k].item() > 0 for k in COMPONENTS)
+    assert res["loss"].item() == pytest.approx(expected, rel=1e-5)
+    assert res["loss"].item() == pytest.approx(sum(res[f"loss_{k}"].item() for k in COMPONENTS), rel=1e-6)
+
+
+def test_every_stack_and_layer_gets_gradient():
+    out = fake_outputs()
+    MapCriterion.from_config(CFG)(out, targets())["loss"].backward()
+    for s in range(3):
+        for layer in range(2):
+            assert out["all_cls_scores"].grad[s, layer].abs().sum() > 0
+            assert out["all_pts_preds"].grad[s, layer].abs().sum() > 0
+
+
+def grads(mode, cfg=CFG):
+    out = fake_outputs()
+    res = MapCriterion.from_config(cfg, vddl_mode=mode)(out, targets())
+    res["loss"].backward()
+    return res, out["all_pts_preds"].grad.clone()
+
+
+def test_official_vddl_reports_a_value_but_no_gradient():
+    off, g_off = grads("off")
+    official, g_official = grads("official")
+    paper, g_paper = grads("paper")
+    assert off["loss_vddl"].item() == 0.0
+    assert official["loss_vddl"].item() > 0 and paper["loss_vddl"].item() > 0
+    assert torch.equal(g_off, g_official)
+    assert not torch.allclose(g_off, g_paper)
+
+
+def test_weights_come_from_the_config():
+    no_vddl = CFG.replace(loss_vddl_weight=0.0)
+    res, g = grads("paper", no_vddl)
+    _, g_off = grads("off")
+    assert res["loss_vddl"].item() == 0.0
+    assert torch.allclose(g, g_off)
+    double = MapCriterion.from_config(CFG.replace(loss_pts_weight=10.0))(fake_outputs(), targets())
+    single = MapCriterion.from_config(CFG)(fake_outputs(), targets())
+    assert double["loss_pts"].item() == pytest.approx(2 * single["loss_pts"].item(), rel=1e-6)
+
+
+def test_frame_without_gt_trains_classification_only():
+    out = fake_outputs()
+    empty = [build_targets([], CFG.class_names, CFG.pc_range, 20)]
+    res = MapCriterion.from_config(CFG)(out, empty)
+    res["loss"].backward()
+    assert res["loss_pts"].item() == 0.0 and res["loss_cls"].item() > 0
+    assert out["all_pts_preds"].grad is None or float(out["all_pts_preds"].grad.abs().sum()) == 0.0
+
+
+def test_mismatched_batch_is_an_error():
+    with pytest.raises(ValueError):
+        MapCriterion.from_config(CFG)(fake_outputs(), targets() * 2)
