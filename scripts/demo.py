@@ -22,11 +22,10 @@ import time
 import urllib.request
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from admap.deploy.runtime import sha256_file
+from admap.modeling.checkpoint import DEMO_CHECKPOINT
 
-from admap.modeling.checkpoint import DEMO_CHECKPOINT  # noqa: E402
-from admap.deploy.runtime import sha256_file  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:

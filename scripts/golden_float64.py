@@ -2,7 +2,7 @@
 against a float64 evaluation of the same model (the lidar branch stays float32: its
 voxel cells are defined in float32 arithmetic).
 
-    python scripts/golden_float64.py [../shared/golden/e2e_fusion_small]
+    python scripts/golden_float64.py [tests/fixtures/golden/e2e_fusion_small]
 
 Prints, per output, the max abs difference fixture vs float64, ours vs float64, ours vs
 fixture, and ours at 1 thread vs 2 threads: the evidence behind ``admap.golden.NOISE_BOUNDS``.
@@ -16,12 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from admap import golden  # noqa: E402
-from admap.golden import runners_model  # noqa: E402
-from admap.modeling.lidar.branch import LidarBranch  # noqa: E402
-from admap.modeling.model import ADMap  # noqa: E402
+from admap import golden
+from admap.golden import runners_model
+from admap.modeling.lidar.branch import LidarBranch
+from admap.modeling.model import ADMap
 
 
 def run(fx, threads: int, float64: bool) -> dict[str, np.ndarray]:
@@ -55,7 +53,7 @@ def _double(t):
 
 
 def main(argv: list[str]) -> int:
-    path = Path(argv[0] if argv else Path(__file__).resolve().parents[2] / "shared/golden/e2e_fusion_small")
+    path = Path(argv[0] if argv else Path(__file__).resolve().parents[1] / "tests/fixtures/golden/e2e_fusion_small")
     fx = golden.Fixture.load(path)
     ref = fx.outputs
     ours, ours1, exact = run(fx, 2, False), run(fx, 1, False), run(fx, 2, True)

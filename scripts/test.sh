@@ -4,5 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
 . .venv/bin/activate
-# golden fixtures: $ADMAP_SHARED, else ../shared (see tests/conftest.py)
+# lint first (pyproject.toml [tool.ruff]); golden fixtures: tests/fixtures/golden, or $ADMAP_SHARED/golden
+ruff check .
 exec python -m pytest -q "$@"

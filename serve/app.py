@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import json
 import logging
+import math
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -28,7 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from admap.deploy.runtime import ModelDirError
 
 from . import __version__
-from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError
+from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError, invalid
 from .multipart import drain_unread, read_multipart
 from .predictor import CALIBRATION_PART, MAX_CALIBRATION_BYTES, POINTS_PART, Predictor
 from .schemas import ErrorResponse, ModelSummary, PredictResponse, Readiness
@@ -100,14 +102,57 @@ def frame_format_doc(p: Predictor) -> str:
     )
 
 
+def _number(**bounds) -> dict:
+    return {"type": "number", **bounds}
+
+
+def _matrix(rows: list, what: str) -> dict:
+    """A JSON Schema for a square matrix given row by row (``prefixItems`` per row)."""
+    return {"type": "array", "description": what, "minItems": len(rows), "maxItems": len(rows),
+            "prefixItems": rows, "items": False}
+
+
+def _row(*cells) -> dict:
+    return {"type": "array", "minItems": len(cells), "maxItems": len(cells), "prefixItems": list(cells),
+            "items": False}
+
+
+def calibration_schema(camera_names) -> dict:
+    """The calibration part as JSON Schema: what the service checks that JSON Schema can say
+    (shapes, fx, fy > 0, the constant last rows, one entry per camera part); the rest (finite,
+    K invertible, rotation blocks orthonormal) is in the descriptions and answered with 422."""
+    rigid = _matrix([_row(_number(), _number(), _number(), _number()) for _ in range(3)]
+                    + [{"const": [0, 0, 0, 1]}], "4x4 rigid transform: [:3,:3] a rotation (R R^T = I, det 1), "
+                                                 "last row [0, 0, 0, 1]")
+    intrinsics = _matrix([_row(_number(exclusiveMinimum=0), _number(), _number()),
+                          _row(_number(), _number(exclusiveMinimum=0), _number()), {"const": [0, 0, 1]}],
+                         "3x3 pinhole K of the image as sent: fx, fy > 0, invertible, last row [0, 0, 1]")
+    camera = {"type": "object", "required": ["intrinsics", "camera2ego"],
+              "properties": {"intrinsics": intrinsics, "camera2ego": rigid}}
+    return {"type": "object", "description": CALIBRATION_FORMAT, "required": ["cameras", "lidar2ego"],
+            "properties": {"cameras": {"type": "object", "required": list(camera_names),
+                                       "properties": {c: camera for c in camera_names},
+                                       "additionalProperties": False},
+                           "lidar2ego": rigid}}
+
+
+def calibration_example(camera_names, source_hw) -> dict:
+    """A valid calibration: a ring of cameras 1.5 m up, pinhole K of a source-size image."""
+    h, w = source_hw
+    cams = {}
+    for i, cam in enumerate(camera_names):
+        yaw = 2 * math.pi * i / len(camera_names)
+        c, s = round(math.cos(yaw), 6), round(math.sin(yaw), 6)
+        cams[cam] = {"intrinsics": [[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]],
+                     "camera2ego": [[s, 0, c, 1.0], [-c, 0, s, 0.0], [0, -1, 0, 1.5], [0, 0, 0, 1]]}
+    return {"cameras": cams, "lidar2ego": [[1, 0, 0, 0.94], [0, 1, 0, 0], [0, 0, 1, 1.84], [0, 0, 0, 1]]}
+
+
 def predict_openapi(p: Predictor) -> dict:
     props = {c: {"type": "string", "format": "binary", "description": f"{IMAGE_FORMAT} from camera {c}"}
              for c in p.camera_names}
-    props[CALIBRATION_PART] = {"type": "string", "description": CALIBRATION_FORMAT,
-                               "example": '{"cameras": {"' + p.camera_names[0] + '": {"intrinsics": '
-                                          '[[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]], "camera2ego": '
-                                          '[[0, 0, 1, 1.7], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]]}, ...}, '
-                                          '"lidar2ego": [[1, 0, 0, 0.94], [0, 1, 0, 0], [0, 0, 1, 1.84], [0, 0, 0, 1]]}'}
+    props[CALIBRATION_PART] = {**calibration_schema(p.camera_names),
+                               "example": calibration_example(p.camera_names, p.cfg.source_image_size)}
     props[POINTS_PART] = {"type": "string", "format": "binary", "description": POINTS_FORMAT}
     required = list(p.camera_names) + [CALIBRATION_PART] + ([POINTS_PART] if p.fusion else [])
     encoding = {c: {"contentType": "image/jpeg, image/png"} for c in p.camera_names}
@@ -118,6 +163,33 @@ def predict_openapi(p: Predictor) -> dict:
                                 "schema": {"type": "object", "required": required, "properties": props,
                                            "additionalProperties": False},
                                 "encoding": encoding}}}}
+
+
+def check_calibration_numbers(data: bytes) -> None:
+    """422 for an integer in a calibration matrix that no float64 can hold (``10**400``): JSON
+    allows it, ``json.loads`` reads it, and numpy would raise OverflowError on it (a 500).
+    ``1e400`` parses to inf and is refused as non-finite further on; malformed JSON is left to
+    the decoder, which names it."""
+    try:
+        obj = json.loads(data)
+    except (RecursionError, ValueError):
+        return
+    if not isinstance(obj, dict):
+        return
+    matrices = [("calibration.lidar2ego", obj.get("lidar2ego"))]
+    cams = obj.get("cameras")
+    for name, cam in (cams.items() if isinstance(cams, dict) else ()):
+        if isinstance(cam, dict):
+            matrices += [(f"calibration.cameras.{name}.{key}", cam.get(key)) for key in ("intrinsics", "camera2ego")]
+    for fld, value in matrices:
+        stack = [value]
+        while stack:
+            node = stack.pop()
+            if isinstance(node, list):
+                stack.extend(node)
+            elif isinstance(node, int) and not isinstance(node, bool) and abs(node) > sys.float_info.max:
+                raise invalid(fld, f"an integer of {len(str(abs(node)))} digits is beyond the float64 range",
+                              "a matrix of finite numbers (at most ~1.8e308)")
 
 
 def _error_response(exc: ApiError) -> JSONResponse:
@@ -177,6 +249,10 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
             raise ApiError(401, "unauthorized", "authorization", "missing or wrong bearer token",
                            "header Authorization: Bearer <ADMAP_API_TOKEN>", headers={"WWW-Authenticate": "Bearer"})
 
+    def prepare(files: dict, dims: dict):
+        check_calibration_numbers(files["calibration.json"])
+        return predictor.prepare(files, dims)
+
     @app.get("/healthz", summary="Liveness: the process answers")
     async def healthz() -> dict:
         return {"status": "alive"}
@@ -219,7 +295,7 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
             del parts
             t_recv = time.perf_counter()
             loop = asyncio.get_running_loop()
-            prepared = await loop.run_in_executor(state.prep_pool, predictor.prepare, files, dims)
+            prepared = await loop.run_in_executor(state.prep_pool, prepare, files, dims)
             outputs, inference_ms = await loop.run_in_executor(state.infer_pool, predictor.infer, prepared.inputs)
             t_post = time.perf_counter()
             elements = predictor.elements(outputs, thr)

@@ -1,17 +1,10 @@
-"""The model behind the service: checks a posted frame, preprocesses it as the manifest says,
-runs the backend and turns its outputs into map elements.
+"""The model behind the service: checks a posted frame, turns it into deploy inputs, runs the
+backend and turns its outputs into map elements.
 
-Decoding, validation and preprocessing are ``admap.data``'s (``decode_frame``,
-``preprocess``) and ``admap.deploy.specs.validate_inputs``; this module only adds what an HTTP
-upload needs on top: which parts must be there, header checks before decoding, limits, the
-image-size rule and field names the client recognises.
-
-Image size rule: an image of the config's source size (``source_image_size``, e.g. 900x1600)
-is resized by ``image_scale`` exactly as in training. An image of any other size H x W is
-resized by ``s = image_scale * min(H0 / H, W0 / W)`` (aspect ratio kept) so that it fits the
-box the source size would fill (``int(H0 * image_scale)`` x ``int(W0 * image_scale)``); the
-result is padded bottom/right with zeros to the network size and ``img_aug_matrix`` is
-``diag(s, s, 1, 1)``, so the geometry stays exact with the intrinsics of the raw image.
+Decoding is ``admap.data.decode_frame``, frame -> inputs ``admap.deploy.frame_inputs`` (with
+the image size rule), outputs -> elements ``admap.deploy.elements``; this module only adds
+what an HTTP upload needs on top: which parts must be there, header checks before decoding,
+limits and the field names the client recognises.
 """
 from __future__ import annotations
 
@@ -23,9 +16,13 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from admap.config.constants import deploy_input_names
 from admap.config.presets import ADMapConfig
-from admap.data import FrameError, SensorFrame, decode_frame, encode_frame, preprocess
+from admap.data import FrameError, SensorFrame, decode_frame, encode_frame
+from admap.deploy.elements import element_json, elements_for
+from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.runtime import ModelDir, ModelDirError, open_backend
+from admap.deploy.specs import InputError
 
 from .errors import IMAGE_FORMAT, POINTS_FORMAT, ApiError, frame_field, invalid
 from .images import ImageHeaderError, sniff_image
@@ -36,7 +33,6 @@ POINT_BYTES = 20
 CALIBRATION_PART = "calibration"
 POINTS_PART = "points"
 MAX_CALIBRATION_BYTES = 1 << 20
-MIN_MODEL_POINTS = 2
 IMAGE_TYPES = {"image/jpeg", "image/jpg", "image/pjpeg", "image/png", "application/octet-stream"}
 CALIBRATION_TYPES = {"application/json", "text/json", "text/plain", "application/octet-stream"}
 POINTS_TYPES = {"application/octet-stream", "binary/octet-stream"}
@@ -73,8 +69,7 @@ class Predictor:
         self.class_names = tuple(m["class_names"])
         if self.camera_names != tuple(self.cfg.camera_names) or self.class_names != tuple(self.cfg.class_names):
             raise ModelDirError(f"{where}: camera_names / class_names disagree with the config")
-        wanted = ["img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego"]
-        wanted += ["points"] if self.cfg.fusion else []
+        wanted = list(deploy_input_names(self.cfg.fusion))
         if sorted(self.model_dir.input_names) != sorted(wanted):
             raise ModelDirError(f"{where}: inputs {self.model_dir.input_names} are not the deploy inputs {wanted}")
         if not {"scores", "labels", "pts"} <= set(self.model_dir.output_names):
@@ -182,77 +177,21 @@ class Predictor:
         prepared.timing_ms.update(decode=_ms(t1 - t0), preprocess=_ms(time.perf_counter() - t1))
         return prepared
 
-    def camera_scale(self, hw: tuple[int, int]) -> float:
-        """The resize factor of an H x W image (module docstring: image size rule)."""
-        h0, w0 = self.cfg.source_image_size
-        if tuple(hw) == (h0, w0):
-            return float(self.cfg.image_scale)
-        return float(self.cfg.image_scale) * min(h0 / hw[0], w0 / hw[1])
-
     def frame_inputs(self, frame: SensorFrame) -> Prepared:
-        """Deploy inputs of a validated frame: ``admap.data.preprocess`` per group of cameras
-        that share a resolution, then ``admap.deploy.specs.validate_inputs``."""
-        cfg = self.cfg
-        groups: dict[tuple[int, int], list[str]] = {}
-        for cam in self.camera_names:
-            groups.setdefault(frame.images[cam].shape[:2], []).append(cam)
-        per_cam: dict[str, dict] = {}
-        common = None
-        for hw, cams in groups.items():
-            scale = self.camera_scale(hw)
-            if int(hw[0] * scale) < 1 or int(hw[1] * scale) < 1:
-                raise invalid(cams[0], f"a {hw[1]}x{hw[0]} image shrinks to nothing at the network size "
-                                       f"{cfg.image_size[1]}x{cfg.image_size[0]}", camera_names=self.camera_names)
-            sub = frame if len(groups) == 1 else SensorFrame(
-                images={c: frame.images[c] for c in cams}, intrinsics={c: frame.intrinsics[c] for c in cams},
-                camera2ego={c: frame.camera2ego[c] for c in cams}, lidar2ego=frame.lidar2ego,
-                points=frame.points[:0])
-            try:
-                arrays = preprocess(sub, cams, image_size=tuple(cfg.image_size), scale=scale,
-                                    mean=cfg.img_mean, std=cfg.img_std)
-            except FrameError as exc:
-                raise invalid(cams[0], f"{hw[1]}x{hw[0]} image: {exc}", camera_names=self.camera_names) from None
-            common = common or arrays
-            for i, c in enumerate(cams):
-                per_cam[c] = {k: arrays[k][:, i] for k in ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix")}
-        inputs = {k: np.ascontiguousarray(np.stack([per_cam[c][k] for c in self.camera_names], axis=1))
-                  for k in ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix")}
-        inputs["lidar2ego"] = common["lidar2ego"]
-        prepared = Prepared(inputs, {})
-        if self.fusion:
-            pts = np.ascontiguousarray(frame.points[:, :cfg.lidar_in_channels], dtype=np.float32)
-            prepared.num_points = int(len(pts))
-            if len(pts) < MIN_MODEL_POINTS:
-                if len(pts) == 0:
-                    prepared.warnings.append("points: empty point cloud; the lidar branch sees no points")
-                pts = np.concatenate([pts, self.placeholder_points(MIN_MODEL_POINTS - len(pts))])
-            inputs["points"] = pts
-        self.validate(inputs)
-        return prepared
-
-    def placeholder_points(self, n: int) -> np.ndarray:
-        """Points outside the voxelizer range: dropped by the model, they only fill the graph's
-        minimum point count, so a cloud of 0 or 1 points is answered as it is."""
-        lo, hi = np.asarray(self.cfg.lidar_range[:3]), np.asarray(self.cfg.lidar_range[3:])
-        p = np.zeros((n, self.cfg.lidar_in_channels), dtype=np.float32)
-        p[:, :3] = hi + (hi - lo)
-        return p
-
-    def validate(self, inputs: dict) -> None:
-        import torch
-
-        from admap.deploy.specs import InputError, validate_inputs
-
-        t = {k: torch.from_numpy(v) for k, v in inputs.items()}
+        """Deploy inputs of a decoded frame (``admap.deploy.frame_inputs``), with its errors
+        named by the parts and fields the client sent."""
         try:
-            validate_inputs(self.cfg, t["img"], t["camera2ego"], t["camera_intrinsics"], t["img_aug_matrix"],
-                            t["lidar2ego"], t.get("points"))
+            fi = frame_inputs(frame, self.cfg)
+        except FrameError as exc:
+            fld = frame_field(exc.field)
+            raise invalid(fld, str(exc).split(": ", 1)[-1], camera_names=self.camera_names) from None
         except InputError as exc:
             fld = {"camera2ego": "calibration.cameras", "camera_intrinsics": "calibration.cameras",
                    "lidar2ego": "calibration.lidar2ego", "points": "points"}.get(exc.field)
             if fld is None:
                 raise RuntimeError(f"preprocessing produced an invalid input: {exc}") from None
             raise invalid(fld, str(exc)) from None
+        return Prepared(fi.arrays, {}, fi.warnings, fi.num_points)
 
     # ------------------------------------------------------------------ model side
 
@@ -262,24 +201,9 @@ class Predictor:
         return out, _ms(time.perf_counter() - t)
 
     def elements(self, outputs: Mapping[str, np.ndarray], score_threshold: float) -> list[dict]:
-        """Elements with score >= threshold, best first; raises RuntimeError on outputs that
-        are not what the manifest promises (never answer with them)."""
-        scores = np.asarray(outputs["scores"])
-        labels = np.asarray(outputs["labels"])
-        pts = np.asarray(outputs["pts"])
-        k, p = self.cfg.max_num, self.cfg.num_pts
-        if scores.shape != (1, k) or labels.shape != (1, k) or pts.shape != (1, k, p, 2):
-            raise RuntimeError(f"model outputs have shapes scores {scores.shape}, labels {labels.shape}, "
-                               f"pts {pts.shape}; expected (1, {k}), (1, {k}), (1, {k}, {p}, 2)")
-        if not (np.isfinite(scores).all() and np.isfinite(pts).all()):
-            raise RuntimeError("model produced NaN or inf scores / points")
-        if labels.min() < 0 or labels.max() >= len(self.class_names):
-            raise RuntimeError(f"model produced labels outside 0..{len(self.class_names) - 1}")
-        scores, labels, pts = scores[0], labels[0], pts[0]
-        order = np.argsort(-scores, kind="stable")
-        return [{"class": self.class_names[int(labels[i])], "label": int(labels[i]), "score": float(scores[i]),
-                 "points": np.round(pts[i].astype(np.float64), 4).tolist()}
-                for i in order if scores[i] >= score_threshold]
+        """Elements with score >= threshold, best first, as answered (``admap.deploy.elements``);
+        raises ``OutputError`` on outputs that are not what the manifest promises."""
+        return [element_json(e, self.class_names) for e in elements_for(self.cfg, outputs, score_threshold)]
 
     def warm_up(self) -> float:
         """One full pass (encode -> decode -> preprocess -> model -> elements) on a synthetic

@@ -1,6 +1,4 @@
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,33 +11,20 @@ torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 from tests import REPO
 
 
-def _shared_root() -> Path:
-    """``$ADMAP_SHARED``, else ``../shared`` beside this checkout, else ``../shared`` beside
-    the local repository it was cloned from (a clone made elsewhere, e.g. in a temp dir)."""
+def _golden_root() -> Path:
+    """``$ADMAP_SHARED/golden`` when that is set, else the copy in this repository
+    (``tests/fixtures/golden``, see its PROVENANCE.md)."""
     env = os.environ.get("ADMAP_SHARED")
-    if env:
-        return Path(env)
-    here = REPO.parent / "shared"
-    if here.exists():
-        return here
-    try:
-        origin = subprocess.run(["git", "-C", str(REPO), "config", "--get", "remote.origin.url"],
-                                capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        origin = ""
-    if origin and Path(origin).is_dir() and (Path(origin).resolve().parent / "shared").exists():
-        return Path(origin).resolve().parent / "shared"
-    return here
+    return Path(env) / "golden" if env else REPO / "tests" / "fixtures" / "golden"
 
 
-SHARED = _shared_root()
-GOLDEN = SHARED / "golden"
+GOLDEN = _golden_root()
 
 
 @pytest.fixture(scope="session")
 def golden_root() -> Path:
     if not GOLDEN.exists():
-        pytest.fail(f"golden fixtures not found at {GOLDEN}; set ADMAP_SHARED")
+        pytest.fail(f"golden fixtures not found at {GOLDEN} (ADMAP_SHARED={os.environ.get('ADMAP_SHARED')!r})")
     return GOLDEN
 
 
@@ -51,8 +36,7 @@ def _export_tiny(config: str, out: Path, env_var: str) -> Path:
     given = os.environ.get(env_var)
     if given:
         return Path(given)
-    sys.path.insert(0, str(REPO))
-    from export.to_onnx import export_model
+    from admap.deploy.export import export_model
 
     export_model(config=config, init="random", seed=0, out=out)
     return out

@@ -35,7 +35,7 @@ def test_checkpoint_is_small_and_loads_completely(demo):
     assert model.cfg == PRESETS["demo_fusion"]
     assert report.unused == {} and len(report.loaded) == len(model.state_dict())
     record = read_checkpoint(DEMO_CHECKPOINT)["train"]
-    assert record["command"].startswith("python -m admap.training.train") and record["step"] >= 1000
+    assert record["command"].startswith("python -m admap.train") and record["step"] >= 1000
     assert record["history"] and "mAP" in record["history"][-1]
 
 

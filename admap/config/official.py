@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from admap.config.presets import AV2_CAMERAS, MAP_CLASSES, NUSCENES_CAMERAS, ADMapConfig, padded_size
+from admap.config.translate import head_kwargs
 
 
 class UnsupportedConfigError(ValueError):
@@ -267,15 +268,10 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
     _expect(head.get("use_fast_perception_neck", False), (True,),
             "model.pts_bbox_head.use_fast_perception_neck")
     _expect(head.get("num_vec_one2many", 0), (0,), "model.pts_bbox_head.num_vec_one2many")
-    _expect(head.get("query_embed_type", "instance_pts"), ("instance_pts",),
-            "model.pts_bbox_head.query_embed_type")
-    _expect(head.get("with_box_refine", True), (True,), "model.pts_bbox_head.with_box_refine")
-    _expect(head.get("as_two_stage", False), (False,), "model.pts_bbox_head.as_two_stage")
     if (head.get("aux_seg") or {}).get("use_aux_seg", False):
         raise UnsupportedConfigError("model.pts_bbox_head.aux_seg.use_aux_seg=True is not supported")
     if (head.get("z_cfg") or {}).get("pred_z_flag", False):
         raise UnsupportedConfigError("model.pts_bbox_head.z_cfg.pred_z_flag=True (3-D points) is not supported")
-
     tr = _need(head, "transformer", "model.pts_bbox_head")
     _expect(tr.get("type"), ("MapTRPerceptionTransformer",), "transformer.type")
     embed = int(_need(tr, "embed_dims", "transformer"))
@@ -283,27 +279,18 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
     _expect(enc.get("type"), ("LSSTransform",), "transformer.encoder.type")
     dec = _need(tr, "decoder", "transformer")
     _expect(dec.get("type"), ("MapTRDecoder",), "transformer.decoder.type")
-    layer = _need(dec, "transformerlayers", "transformer.decoder")
-    order = tuple(layer.get("operation_order", ()))
-    _expect(order, (("self_attn", "norm", "cross_attn", "norm", "self_attn", "norm", "ffn", "norm"),),
-            "transformer.decoder.transformerlayers.operation_order")
-    attn = layer.get("attn_cfgs") or []
-    _expect(tuple(a.get("type") for a in attn),
-            (("MultiheadAttention", "CustomMSDeformableAttention", "CustomInstanceSelfAttention"),),
-            "transformer.decoder.transformerlayers.attn_cfgs types")
-    _expect(attn[1].get("num_levels", 4), (1,), "CustomMSDeformableAttention.num_levels")
-    num_vec = int(_need(head, "num_vec_one2one", "model.pts_bbox_head"))
-    if attn[2].get("num_instance", num_vec) != num_vec:
-        raise UnsupportedConfigError("CustomInstanceSelfAttention.num_instance must equal num_vec_one2one")
-    ffn = layer.get("ffn_cfgs") or {}
-    ffn_dims = int(layer.get("feedforward_channels", ffn.get("feedforward_channels", 1024)))
-    fpn = _need(model, "pts_bbox_head", "model")["neck"]
-    _expect(fpn.get("type"), ("FastPN",), "model.pts_bbox_head.neck.type")
-    coder = _need(head, "bbox_coder", "model.pts_bbox_head")
+    _need(head, "num_vec_one2one", "model.pts_bbox_head")
+    _expect(_need(head, "neck", "model.pts_bbox_head").get("type"), ("FastPN",), "model.pts_bbox_head.neck.type")
+    _need(head, "bbox_coder", "model.pts_bbox_head")
+    try:
+        hk = head_kwargs(head)
+    except (ValueError, KeyError) as exc:
+        raise UnsupportedConfigError(f"model.pts_bbox_head: {exc}") from None
+    fpn = hk["neck"]
     num_cams = int(tr.get("num_cams", 6))
 
     map_classes = env.get("map_classes", MAP_CLASSES)
-    num_classes = int(_need(head, "num_classes", "model.pts_bbox_head"))
+    num_classes = hk["num_classes"]
     if isinstance(map_classes, _Opaque) or len(map_classes) != num_classes:
         map_classes = MAP_CLASSES[:num_classes] if num_classes <= 3 else \
             tuple(f"class_{i}" for i in range(num_classes))
@@ -320,20 +307,20 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
         lss_voxel_size=_tuplify([float(x) for x in _need(enc, "voxel_size", "transformer.encoder")]),
         dbound=_tuplify([float(x) for x in _need(enc, "dbound", "transformer.encoder")]),
         lss_downsample=int(enc.get("downsample", 1)),
-        bev_h=int(_need(head, "bev_h", "model.pts_bbox_head")),
-        bev_w=int(_need(head, "bev_w", "model.pts_bbox_head")),
+        bev_h=int(hk["bev_h"]), bev_w=int(hk["bev_w"]),
         mpn_out_channels=_tuplify(fpn["out_channels"]), mpn_layer_nums=_tuplify(fpn["layer_nums"]),
-        mpn_layer_strides=_tuplify(fpn["layer_strides"]), mpn_test_mode=bool(fpn.get("test_mode", False)),
-        num_heads=int(attn[0].get("num_heads", 8)), ffn_dims=ffn_dims,
-        num_decoder_layers=int(_need(dec, "num_layers", "transformer.decoder")),
-        num_vec=num_vec, num_pts=int(head.get("num_pts_per_vec", 20)),
-        msda_points=int(attn[1].get("num_points", 4)), dropout=float(attn[0].get("dropout", 0.1)),
-        post_center_range=_tuplify([float(x) for x in _need(coder, "post_center_range", "bbox_coder")]),
-        max_num=int(coder.get("max_num", 100)),
+        mpn_layer_strides=_tuplify(fpn["layer_strides"]), mpn_test_mode=bool(fpn["test_mode"]),
+        num_heads=int(hk["num_heads"]), ffn_dims=int(hk["ffn_dims"]),
+        num_decoder_layers=int(hk["num_layers"]), num_vec=int(hk["num_vec"]), num_pts=int(hk["num_pts"]),
+        msda_points=int(hk["msda_points"]), dropout=float(hk["dropout"]),
+        post_center_range=_tuplify([float(x) for x in hk["post_center_range"]]),
+        max_num=int(hk["max_num"]),
         loss_cls_weight=w("loss_cls", 2.0), loss_pts_weight=w("loss_pts", 5.0),
         loss_dir_weight=w("loss_dir", 0.005), loss_vddl_weight=w("loss_diff_pts", 1.0),
     )
-    if int(head.get("in_channels", embed)) != embed or int(fpn.get("in_channels", embed)) != embed:
+    if hk["embed_dims"] != embed:
+        raise UnsupportedConfigError("the decoder's embed_dims must equal transformer.embed_dims")
+    if int(head.get("in_channels", embed)) != embed or int(fpn["in_channels"]) != embed:
         raise UnsupportedConfigError("pts_bbox_head.in_channels and neck.in_channels must equal embed_dims")
     if int(neck.get("out_channels", embed)) != embed:
         raise UnsupportedConfigError("img_neck.out_channels must equal transformer.embed_dims")

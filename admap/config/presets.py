@@ -11,13 +11,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
-NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT",
-                    "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-AV2_CAMERAS = ("ring_front_center", "ring_front_right", "ring_front_left",
-               "ring_rear_right", "ring_rear_left", "ring_side_right", "ring_side_left")
-MAP_CLASSES = ("divider", "ped_crossing", "boundary")
-IMAGENET_MEAN = (123.675, 116.28, 103.53)
-IMAGENET_STD = (58.395, 57.12, 57.375)
+from admap.config.constants import AV2_CAMERAS, IMAGENET_MEAN, IMAGENET_STD, MAP_CLASSES, NUSCENES_CAMERAS
 
 
 def padded_size(source_hw: tuple[int, int], scale: float, divisor: int = 32) -> tuple[int, int]:
@@ -206,7 +200,7 @@ PRESETS: dict[str, ADMapConfig] = {
 
 
 def get_config(name_or_config: "str | ADMapConfig | dict") -> ADMapConfig:
-    """A preset by name, a config dict, or a config as is."""
+    """A preset by name, a config dict, or a config as is (files: :func:`admap.config.resolve_config`)."""
     if isinstance(name_or_config, ADMapConfig):
         return name_or_config
     if isinstance(name_or_config, dict):

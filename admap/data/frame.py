@@ -21,9 +21,9 @@ from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
-CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT",
-                "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-MAP_CLASSES = ("divider", "ped_crossing", "boundary")
+from admap.config.constants import MAP_CLASSES
+from admap.config.constants import NUSCENES_CAMERAS as CAMERA_NAMES
+
 POINT_DIMS = 5
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
 CALIBRATION_FILE = "calibration.json"

@@ -17,11 +17,10 @@ import numpy as np
 
 from admap.data.frame import CAMERA_NAMES, FrameError, SensorFrame
 
-IMAGENET_MEAN = (123.675, 116.28, 103.53)
-IMAGENET_STD = (58.395, 57.12, 57.375)
+from admap.config.constants import IMAGENET_MEAN, IMAGENET_STD, INPUT_NAMES
+
 DEFAULT_SCALE = 0.5
 SIZE_DIVISOR = 32
-INPUT_NAMES = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points")
 
 
 def resized_size(hw: tuple[int, int], scale: float) -> tuple[int, int]:

@@ -34,6 +34,8 @@ import numpy as np
 
 from admap.data.frame import CAMERA_NAMES, MapElement, SensorFrame, gt_to_json, rigid_inverse
 
+SYNTHETIC_CAMERAS = CAMERA_NAMES
+
 PC_RANGE = (-15.0, -30.0, 15.0, 30.0)
 IMAGE_HW = (900, 1600)
 RASTER_RES = 0.05

@@ -92,7 +92,9 @@ class OrtBackend:
 
     name = "ort"
 
-    def __init__(self, model_dir: ModelDir, threads: int | None = None, spin: bool = True):
+    def __init__(self, model: ModelDir | Path, threads: int | None = None, spin: bool = True):
+        """``model``: an opened model directory, or the path of an ONNX file (the exporter's
+        parity gate runs the graph before the directory has its manifest)."""
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -101,7 +103,8 @@ class OrtBackend:
         so.inter_op_num_threads = 1
         if not spin:
             so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(model_dir.file("onnx")), so, providers=["CPUExecutionProvider"])
+        path = model.file("onnx") if isinstance(model, ModelDir) else Path(model)
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
 
@@ -133,12 +136,21 @@ class TorchScriptBackend(TorchBackend):
 
     name = "ts"
 
-    def __init__(self, model_dir: ModelDir, threads: int | None = None):
+    def __init__(self, model: ModelDir | Path, threads: int | None = None,
+                 input_names: list[str] | None = None, output_names: list[str] | None = None):
+        """``model``: an opened model directory, or the path of a TorchScript file with its
+        ``input_names`` / ``output_names``."""
         import torch
 
         torch.set_num_threads(_threads(threads))
-        self.module = torch.jit.load(str(model_dir.file("torchscript")), map_location="cpu").eval()
-        self.input_names, self.output_names = model_dir.input_names, model_dir.output_names
+        if isinstance(model, ModelDir):
+            path, input_names, output_names = model.file("torchscript"), model.input_names, model.output_names
+        elif input_names is None or output_names is None:
+            raise ValueError("a TorchScript file needs its input_names and output_names")
+        else:
+            path = Path(model)
+        self.module = torch.jit.load(str(path), map_location="cpu").eval()
+        self.input_names, self.output_names = list(input_names), list(output_names)
 
     def _call(self, *args):
         return self.module(*args)
@@ -152,10 +164,12 @@ class EagerBackend(TorchBackend):
     def __init__(self, model, threads: int | None = None):
         import torch
 
-        from admap.deploy.strip import DeployModule
+        from admap.deploy.strip import DeployModule, set_exportable
 
         torch.set_num_threads(_threads(threads))
-        self.module = DeployModule(model).eval()
+        # eager PyTorch runs the eager formulation; a stripped model comes in the export one
+        # (switched in place: the backend owns the model it is given)
+        self.module = DeployModule(set_exportable(model, False)).eval()
         self.input_names, self.output_names = self.module.input_names, self.module.output_names
 
     def _call(self, *args):

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from admap.config.constants import OUTPUT_NAMES, deploy_input_names
 from admap.config.presets import ADMapConfig
 
 
@@ -34,34 +35,32 @@ class TensorSpec:
 
 def input_specs(cfg: ADMapConfig) -> list[TensorSpec]:
     n, (h, w) = cfg.num_cams, cfg.image_size
-    specs = [
-        TensorSpec("img", (1, n, 3, h, w), "float32",
-                   "camera images resized and padded to the network size, RGB, normalised "
-                   "with (x - mean) / std; cameras in config.camera_names order"),
-        TensorSpec("camera2ego", (1, n, 4, 4), "float32", "camera-to-ego rigid transform per camera"),
-        TensorSpec("camera_intrinsics", (1, n, 4, 4), "float32",
-                   "pinhole intrinsics K in the top-left 3x3 (a (1, N, 3, 3) tensor is accepted in eager mode)"),
-        TensorSpec("img_aug_matrix", (1, n, 4, 4), "float32",
-                   "image augmentation applied to the raw image: resize then crop; "
-                   "[:3,:3] = post-rotation/scale, [:3,3] = post-translation"),
-        TensorSpec("lidar2ego", (1, 4, 4), "float32", "lidar-to-ego rigid transform"),
-    ]
-    if cfg.fusion:
-        specs.append(TensorSpec("points", ("num_points", cfg.lidar_in_channels), "float32",
-                                "raw lidar points in the lidar frame: x, y, z, intensity, time lag"
-                                if cfg.lidar_in_channels == 5 else "raw lidar points in the lidar frame"))
-    return specs
+    forms = {
+        "img": ((1, n, 3, h, w), "camera images resized and padded to the network size, RGB, normalised "
+                                 "with (x - mean) / std; cameras in config.camera_names order"),
+        "camera2ego": ((1, n, 4, 4), "camera-to-ego rigid transform per camera"),
+        "camera_intrinsics": ((1, n, 4, 4), "pinhole intrinsics K in the top-left 3x3 "
+                                            "(a (1, N, 3, 3) tensor is accepted in eager mode)"),
+        "img_aug_matrix": ((1, n, 4, 4), "image augmentation applied to the raw image: resize then crop; "
+                                         "[:3,:3] = post-rotation/scale, [:3,3] = post-translation"),
+        "lidar2ego": ((1, 4, 4), "lidar-to-ego rigid transform"),
+        "points": (("num_points", cfg.lidar_in_channels),
+                   "raw lidar points in the lidar frame: x, y, z, intensity, time lag"
+                   if cfg.lidar_in_channels == 5 else "raw lidar points in the lidar frame"),
+    }
+    return [TensorSpec(name, forms[name][0], "float32", forms[name][1]) for name in deploy_input_names(cfg.fusion)]
 
 
 def output_specs(cfg: ADMapConfig) -> list[TensorSpec]:
     k, q, p, c = cfg.max_num, cfg.num_vec, cfg.num_pts, cfg.num_classes
-    return [
-        TensorSpec("scores", (1, k), "float32", "sigmoid score of each decoded element, descending"),
-        TensorSpec("labels", (1, k), "int64", "class index into config.class_names"),
-        TensorSpec("pts", (1, k, p, 2), "float32", "element polylines (x, y) in metres, lidar frame"),
-        TensorSpec("cls_logits", (1, q, c), "float32", "raw classification logits of the final branch"),
-        TensorSpec("pts_norm", (1, q, p, 2), "float32", "final-branch points normalised to [0, 1] over pc_range"),
-    ]
+    forms = {
+        "scores": ((1, k), "float32", "sigmoid score of each decoded element, descending"),
+        "labels": ((1, k), "int64", "class index into config.class_names"),
+        "pts": ((1, k, p, 2), "float32", "element polylines (x, y) in metres, lidar frame"),
+        "cls_logits": ((1, q, c), "float32", "raw classification logits of the final branch"),
+        "pts_norm": ((1, q, p, 2), "float32", "final-branch points normalised to [0, 1] over pc_range"),
+    }
+    return [TensorSpec(name, *forms[name]) for name in OUTPUT_NAMES]
 
 
 _RIGID_TOL = 1e-3

@@ -31,13 +31,33 @@ def _params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def strip_for_deploy(model: ADMap, report: LoadReport | None = None) -> tuple[ADMap, list[dict]]:
+def set_exportable(model: nn.Module, exportable: bool) -> nn.Module:
+    """Switch every layer of ``model`` that has an eager and an export formulation (those
+    with an ``exportable`` attribute: LSS pooling, voxelizer, sparse encoder and convs) to
+    the export one (True) or the eager one (False), in place; returns ``model``.
+
+    Layers take their formulation when they are built (``exportable=`` of their
+    constructors and of ``build_model``) and read only that attribute when they run. This
+    is the single place a built model switches: for converting a model built or loaded in
+    one formulation to run in the other (a deploy copy for tracing and export, an eager
+    backend over a stripped model). Both formulations give the same outputs.
+    """
+    for module in model.modules():
+        if isinstance(getattr(module, "exportable", None), bool):
+            module.exportable = bool(exportable)
+    return model
+
+
+def strip_for_deploy(model: ADMap, report: LoadReport | None = None,
+                     exportable: bool = True) -> tuple[ADMap, list[dict]]:
     """A copy of ``model`` (eval mode) holding only the final branch, and what was removed.
 
     Removed sub-modules are replaced by parameter-free ``nn.Identity`` placeholders so that
-    the remaining keys keep their official names.
+    the remaining keys keep their official names. The copy is switched to the export
+    formulation (``exportable``, see :func:`set_exportable`), what tracing and export need;
+    ``model`` itself is left as it is.
     """
-    stripped = copy.deepcopy(model).eval()
+    stripped = set_exportable(copy.deepcopy(model).eval(), exportable)
     head = stripped.pts_bbox_head
     removed: list[dict] = []
     final = head.final_stack
@@ -67,10 +87,19 @@ def strip_for_deploy(model: ADMap, report: LoadReport | None = None) -> tuple[AD
 
 
 class DeployModule(nn.Module):
-    """Positional inputs and a tuple of outputs in the export order of :mod:`admap.deploy.specs`."""
+    """Positional inputs and a tuple of outputs in the export order of :mod:`admap.deploy.specs`.
+
+    The wrapped model's parameters are frozen (``requires_grad=False``, in place: the deploy
+    module owns the model it is given). A module traced from it then holds no leaf that
+    requires grad, so the TorchScript artifact behaves the same when called plainly, under
+    ``no_grad`` or under ``inference_mode``, in any order: no autograd graph is recorded
+    (outputs never require grad) and the in-place ops of the model (``ReLU(inplace=True)``)
+    never meet a tensor autograd must track.
+    """
 
     def __init__(self, model: ADMap):
         super().__init__()
+        model.requires_grad_(False)
         self.model = model
         self.input_names = [s.name for s in input_specs(model.cfg)]
         self.output_names = [s.name for s in output_specs(model.cfg)]

@@ -1,4 +1,5 @@
-"""Golden runners for the transformer half: IIA, MSDA, decoder, MPN, fuser, head, coder.
+"""Golden runners for the transformer half: IIA, MSDA, decoder (ADMap and MapTRv2), MPN,
+fuser, head, coder.
 
 Each runner translates the official constructor kwargs stored in the fixture into our
 constructors, loads the fixture's state_dict strictly and returns every output the fixture
@@ -12,7 +13,8 @@ from torch import nn
 
 from admap.modeling.checkpoint import DEAD_HEAD_PREFIXES
 from admap.modeling.transformer.coder import MapTRNMSFreeCoder
-from admap.modeling.transformer.decoder import MapTRDecoder, decoder_kwargs_from_config
+from admap.config.translate import DECOUPLED_LAYER, decoder_kwargs, fastpn_kwargs, head_kwargs
+from admap.modeling.transformer.decoder import MapTRDecoder
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, as_spatial_shapes
 from admap.modeling.fuser import ConvFuser
 from admap.golden import Fixture, FixtureError, align_topk, load_strict, register
@@ -81,23 +83,50 @@ def run_msda(fixture: Fixture) -> dict[str, np.ndarray]:
 
 
 class _DecoderWithBranches(nn.Module):
-    """The fixture's state_dict layout: ``decoder.*`` and the head's ``reg_branches.*``."""
+    """The ADMap fixture's state_dict layout: ``decoder.*`` and the head's ``reg_branches.*``."""
 
-    def __init__(self, cfg: dict):
+    def __init__(self, kw: dict):
         super().__init__()
-        kw = _translated(decoder_kwargs_from_config, cfg)
         self.decoder = MapTRDecoder(**kw)
+        self.reg_branches = nn.ModuleList(
+            [reg_branch(kw["embed_dims"]) for _ in range(kw["num_layers"])])
+
+
+class _FlatDecoderWithBranches(MapTRDecoder):
+    """The MapTRv2 fixture's layout: the decoder's own keys (``layers.*``) beside
+    ``reg_branches.*``."""
+
+    def __init__(self, kw: dict):
+        super().__init__(**kw)
         self.reg_branches = nn.ModuleList(
             [reg_branch(kw["embed_dims"]) for _ in range(kw["num_layers"])])
 
 
 @register("MapTRDecoder")
 def run_decoder(fixture: Fixture) -> dict[str, np.ndarray]:
+    """ADMap (``CustomDetrTransformerDecoderLayer``) or MapTRv2
+    (``DecoupledDetrTransformerDecoderLayer``) stack, by ``transformerlayers.type``."""
     if not fixture.kwargs.get("return_intermediate", False):
         raise FixtureError("only return_intermediate=True is supported")
-    module = _loaded(_DecoderWithBranches(fixture.kwargs), fixture)
-    states, refs = module.decoder(
-        fixture.input("query"), fixture.input("query_pos"), fixture.input("value"),
+    kw = _translated(decoder_kwargs, fixture.kwargs)
+    decoupled = kw["layer_type"] == DECOUPLED_LAYER
+    module = _loaded((_FlatDecoderWithBranches if decoupled else _DecoderWithBranches)(kw),
+                     fixture)
+    query = fixture.input("query")
+    if decoupled:
+        # The layers build their mask from the configured one2one / one2many counts; the
+        # fixture's mask must be that one.
+        num_vec = query.shape[0] // kw["num_pts_per_vec"]
+        mask = module.layers[0].instance_attn_mask(num_vec)
+        given = _np(fixture.input("self_attn_mask"))
+        want = np.zeros_like(given) if mask is None else _np(mask)
+        if given.shape != want.shape or not np.array_equal(given, want):
+            raise FixtureError("the fixture's self_attn_mask is not the one2one/one2many "
+                               f"blocking mask for {kw['num_vec_one2one']} + "
+                               f"{kw['num_vec_one2many']} instances")
+    decoder = module if decoupled else module.decoder
+    states, refs = decoder(
+        query, fixture.input("query_pos"), fixture.input("value"),
         fixture.input("reference_points"), as_spatial_shapes(fixture.input("spatial_shapes")),
         reg_branches=module.reg_branches)
     return {"inter_states": _np(states), "inter_references": _np(refs)}
@@ -105,7 +134,7 @@ def run_decoder(fixture: Fixture) -> dict[str, np.ndarray]:
 
 @register("FastPN")
 def run_fastpn(fixture: Fixture) -> dict[str, np.ndarray]:
-    module = _loaded(FastPN(**_translated(FastPN.kwargs_from_config, fixture.kwargs)), fixture)
+    module = _loaded(FastPN(**_translated(fastpn_kwargs, fixture.kwargs)), fixture)
     maps = module(fixture.input(fixture.meta["inputs"][0]))
     return {f"out{i}": _np(m) for i, m in enumerate(maps)}
 
@@ -120,7 +149,7 @@ def run_fuser(fixture: Fixture) -> dict[str, np.ndarray]:
 
 @register("MapTRHead")
 def run_head(fixture: Fixture) -> dict[str, np.ndarray]:
-    head = _translated(MapTRHead.from_config, fixture.kwargs)
+    head = MapTRHead(**_translated(head_kwargs, fixture.kwargs))
     ignore = tuple(fixture.meta.get("dropped_state_dict_prefixes", [])) + tuple(DEAD_HEAD_PREFIXES)
     head = _loaded(head, fixture, ignore)
     bev = fixture.input("bev")

@@ -134,9 +134,6 @@ def load_checkpoint(model: torch.nn.Module, path_or_state_dict, unused_prefixes:
     else:
         ckpt = path_or_state_dict
     sd = extract_state_dict(ckpt)
-    convert = getattr(model, "convert_official_state_dict", None)
-    if callable(convert):
-        sd = convert(sd)
     own = model.state_dict()
     extra = dict(unused_prefixes or {})
     report = LoadReport()
@@ -174,19 +171,15 @@ def save_checkpoint(model: torch.nn.Module, path: str | Path, extra: Mapping | N
 def load_model(path: str | Path, config=None):
     """Build the model a checkpoint needs and load it: ``config`` (preset name, ADMapConfig,
     dict or official config path/text) or else the config embedded in the checkpoint."""
-    from admap.config.presets import ADMapConfig, PRESETS, get_config
+    from admap.config.resolve import resolve_config
     from admap.modeling.model import build_model
-    from admap.config.official import config_from_official
 
     ckpt = read_checkpoint(path)
     if config is None:
         config = checkpoint_config_text(ckpt)
         if config is None:
             raise CheckpointError(f"{path}: no embedded config; pass a config name or file")
-    if isinstance(config, str) and config not in PRESETS:
-        config = config_from_official(config)
-    cfg = get_config(config) if not isinstance(config, ADMapConfig) else config
-    model = build_model(cfg)
+    model = build_model(resolve_config(config))
     report = load_checkpoint(model, ckpt)
     return model, report
 
@@ -196,7 +189,7 @@ DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "demo_fusion.
 
 def demo_checkpoint() -> Path:
     """The trained demo model shipped with the package (``demo_fusion``, trained on synthetic
-    frames by ``python -m admap.training.train``; its training record is in the checkpoint)."""
+    frames by ``python -m admap.training``; its training record is in the checkpoint)."""
     if not DEMO_CHECKPOINT.is_file():
         raise CheckpointError(f"{DEMO_CHECKPOINT}: the demo checkpoint is not installed")
     return DEMO_CHECKPOINT

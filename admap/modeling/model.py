@@ -34,9 +34,14 @@ def _intrinsics4x4(k: torch.Tensor) -> torch.Tensor:
 
 
 class ADMap(nn.Module):
-    """ADMap / MapTR fusion or camera-only model, batch size 1 at deploy time."""
+    """ADMap / MapTR fusion or camera-only model, batch size 1 at deploy time.
 
-    def __init__(self, cfg: ADMapConfig):
+    ``exportable`` builds the layers that have an eager and an export formulation (LSS
+    pooling, voxelizer, sparse convs) in the export one, for tracing or export; both give
+    the same outputs. ``admap.deploy.strip.set_exportable`` switches a built model.
+    """
+
+    def __init__(self, cfg: ADMapConfig, exportable: bool = False):
         super().__init__()
         self.cfg = cfg
         self.img_backbone = ResNet(depth=cfg.resnet_depth, base_channels=cfg.resnet_base_channels, out_indices=(3,))
@@ -46,7 +51,7 @@ class ADMap(nn.Module):
         encoder = LSSTransform(in_channels=cfg.embed_dims, out_channels=cfg.embed_dims,
                                feat_down_sample=cfg.feat_down_sample, pc_range=list(cfg.pc_range),
                                voxel_size=list(cfg.lss_voxel_size), dbound=list(cfg.dbound),
-                               downsample=cfg.lss_downsample)
+                               downsample=cfg.lss_downsample, exportable=exportable)
         fuser = None
         if cfg.fusion:
             from admap.modeling.lidar.branch import LidarBranch
@@ -59,7 +64,8 @@ class ADMap(nn.Module):
                               base_channels=cfg.sparse_base_channels,
                               output_channels=cfg.sparse_output_channels, order=("conv", "norm", "act"),
                               encoder_channels=cfg.sparse_encoder_channels,
-                              encoder_paddings=cfg.sparse_encoder_paddings, block_type="basicblock"))
+                              encoder_paddings=cfg.sparse_encoder_paddings, block_type="basicblock"),
+                exportable=exportable)
             fuser = ConvFuser(in_channels=[cfg.embed_dims, cfg.lidar_bev_channels],
                               out_channels=cfg.embed_dims)
         self.pts_bbox_head = MapTRHead(
@@ -140,14 +146,17 @@ class ADMap(nn.Module):
         return self.forward_deploy(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
 
 
-def build_model(name_or_config: "str | ADMapConfig | dict" = "nuscenes_fusion", seed: int | None = None) -> ADMap:
+def build_model(name_or_config: "str | ADMapConfig | dict" = "nuscenes_fusion", seed: int | None = None,
+                exportable: bool = False) -> ADMap:
     """Build the model for a preset name, an :class:`ADMapConfig` or a config dict.
 
-    ``seed`` gives reproducible random weights (the default model until a trained one ships).
+    ``seed`` gives reproducible random weights (the default model until a trained one ships);
+    ``exportable`` builds the export formulation of the layers that have two (see
+    :class:`ADMap`), which does not change the weights a seed gives.
     """
     cfg = get_config(name_or_config)
     if seed is not None:
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            return ADMap(cfg)
-    return ADMap(cfg)
+            return ADMap(cfg, exportable=exportable)
+    return ADMap(cfg, exportable=exportable)

@@ -1,8 +1,8 @@
 """Train ADMap on synthetic frames: full training structure, official losses and optimiser.
 
-    python -m admap.training.train --config demo_fusion --data synthetic --steps 4000 --lr 1e-3 --augment \
+    python -m admap.training --config demo_fusion --data synthetic --steps 4000 --lr 1e-3 --augment \
         --out demo.pth [--seed 0] [--vddl-mode paper|official|off] [--eval-every 1000] [--init CKPT]
-    python -m admap.training.train --eval CKPT [--eval-frames 40]
+    python -m admap.training --eval CKPT [--eval-frames 40]
 
 Every MPN branch and decoder layer is supervised (:class:`admap.training.losses.MapCriterion`);
 AdamW (lr 6e-4 by default, weight decay 0.01, image backbone lr x0.1), linear warm-up from lr/3 then
@@ -12,7 +12,7 @@ clipping at 35, batch size 1 (the lidar branch takes one sample).
 Data: a fixed pool of synthetic training frames (``--train-frames``, seed ``--data-seed``)
 and held-out frames from another seed (``--eval-seed``) for the periodic chamfer-AP
 evaluation. Rendering costs ~0.3-1 s a frame, so each frame is prepared once: deploy inputs
-(:func:`admap.data.preprocess`) with the lidar points reduced to those the hard voxelizer
+(:func:`admap.deploy.frame_inputs`) with the lidar points reduced to those the hard voxelizer
 keeps (exactly the same voxels, so the same model outputs) plus its targets, cached on disk
 (``--cache-dir``) and in memory. ``--augment`` adds photometric jitter per camera and random
 lidar point dropout / intensity jitter. ``--init CKPT`` continues from a checkpoint (a new
@@ -34,23 +34,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from admap.config.presets import PRESETS, ADMapConfig, get_config
+from admap.config.presets import ADMapConfig
+from admap.config.resolve import resolve_config
 from admap.data.frame import MapElement
+from admap.deploy.elements import elements_for
 from admap.training.losses import VDDL_MODES, MapCriterion
 from admap.training.targets import MapTargets, build_targets
 
 CACHE_VERSION = 1
 DEFAULT_CACHE = Path.home() / ".cache" / "admap" / "synthetic"
-
-
-def resolve_config(name: str) -> ADMapConfig:
-    """A preset (``demo_fusion`` is the shipped demo model's) or a JSON file with a config dict."""
-    if name in PRESETS:
-        return PRESETS[name]
-    path = Path(name)
-    if path.is_file():
-        return get_config(json.loads(path.read_text()))
-    raise KeyError(f"unknown config {name!r}: not a preset ({sorted(PRESETS)}) or a JSON file")
 
 
 # ----------------------------------------------------------------------------- data
@@ -85,13 +77,13 @@ def _cache_key(cfg: ADMapConfig) -> str:
 
 
 def _prepare_arrays(cfg: ADMapConfig, seed: int, index: int, layout: Optional[str]) -> dict[str, np.ndarray]:
-    from admap.data import preprocess
     from admap.data.synthetic import generate_frame
+    from admap.deploy.frame_inputs import frame_inputs
 
     frame = generate_frame(seed, index, layout)
-    arrays = preprocess(frame, cfg.camera_names, image_size=cfg.image_size, scale=cfg.image_scale,
-                        mean=cfg.img_mean, std=cfg.img_std)
-    arrays["points"] = voxel_kept_points(arrays["points"], cfg) if cfg.fusion else arrays["points"][:0]
+    arrays = frame_inputs(frame, cfg, validate=False).arrays
+    arrays["points"] = voxel_kept_points(arrays["points"], cfg) if cfg.fusion else \
+        np.zeros((0, frame.points.shape[1]), np.float32)
     classes = {c: i for i, c in enumerate(cfg.class_names)}
     gt = [e for e in frame.gt or [] if e.cls in classes]
     arrays["gt_cls"] = np.array([classes[e.cls] for e in gt], dtype=np.int64)
@@ -168,12 +160,7 @@ def predict_elements(model, inputs: dict[str, Tensor], score_threshold: float = 
         dec = model.forward_deploy(**inputs)
     finally:
         model.train(was_training)
-    names = model.cfg.class_names
-    out = []
-    for s, l, p in zip(dec["scores"][0].tolist(), dec["labels"][0].tolist(), dec["pts"][0].numpy()):
-        if s >= score_threshold:
-            out.append(MapElement(names[int(l)], p.astype(np.float64), float(s)))
-    return out
+    return elements_for(model.cfg, dec, score_threshold)
 
 
 def evaluate_model(model, samples: Sequence[Sample]) -> dict:
@@ -334,9 +321,9 @@ def _plain(obj):
 # ----------------------------------------------------------------------------- CLI
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m admap.training.train", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m admap.training", description=__doc__.split("\n")[0])
     ap.add_argument("--config", default="demo_fusion",
-                    help="preset (demo_fusion: the shipped demo model) or JSON config file")
+                    help="preset (demo_fusion: the shipped demo model), JSON config file or official config file")
     ap.add_argument("--data", default="synthetic", choices=["synthetic"])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--out", type=Path, help="checkpoint path (admap format)")
@@ -413,7 +400,7 @@ def main(argv=None) -> int:
     history = train(model, train_samples, tc, eval_samples, out=args.out, progress=progress, log=log,
                     extra={"config_name": cfg.name, "data_seed": args.data_seed, "train_frames": args.train_frames,
                            "eval_seed": args.eval_seed, "eval_frames": args.eval_frames,
-                           "command": " ".join(["python -m admap.training.train", *(sys.argv[1:] if argv is None else argv)]),
+                           "command": " ".join(["python -m admap.training", *(sys.argv[1:] if argv is None else argv)]),
                            **({"init": parent} if parent else {})})
     print(f"trained {args.steps} steps in {time.time() - t0:.0f} s; checkpoint {args.out}", file=sys.stderr)
     if history and "mAP" in history[-1]:

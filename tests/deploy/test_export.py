@@ -1,6 +1,5 @@
-"""export/to_onnx.py: stripping, one standard-op graph, TorchScript, parity gate, manifest, Triton."""
-import importlib.metadata
-import importlib.util
+"""admap.deploy.export and export/to_onnx.py: stripping, one standard-op graph, TorchScript,
+parity gate, manifest, Triton."""
 import json
 import subprocess
 import sys
@@ -15,7 +14,9 @@ import torch
 from admap import build_model
 from admap.deploy.strip import DeployModule, strip_for_deploy
 from admap.deploy.sample_inputs import lidar_points, sample_inputs
-from export.to_onnx import ExportError, check_parity
+from admap.deploy.export import ExportError, check_parity
+from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
+from admap.deploy.triton import check_triton_entry
 
 from tests import REPO
 
@@ -68,7 +69,12 @@ def test_fusion_graph_and_manifest(fusion_dir):
     assert [o.name for o in graph.graph.output] == ["scores", "labels", "pts", "cls_logits", "pts_norm"]
     ops = {n.op_type for n in graph.graph.node}
     assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
-    assert "Inverse" not in ops and "ScatterND" in ops
+    assert "Inverse" not in ops
+    # LSS sum pooling: ScatterElements(add), summed in order; ORT's parallel ScatterND(add)
+    # lost updates to shared cells, so no additive ScatterND may be left in the graph
+    reductions = {(n.op_type, a.s.decode()) for n in graph.graph.node for a in n.attribute
+                  if n.op_type.startswith("Scatter") and a.name == "reduction"}
+    assert ("ScatterElements", "add") in reductions and ("ScatterND", "add") not in reductions
     assert sorted(ops) == [o for o in m["onnx"]["op_types"] if "::" not in o]
     frames = m["parity"]["frames"]
     assert len(frames) >= 2 and m["parity"]["trace_points"] not in [f["num_points"] for f in frames]
@@ -149,21 +155,18 @@ def test_camera_only_export(camera_dir):
     assert m["point_cloud_range"] is None
 
 
-def _triton_model_config():
-    dist = importlib.metadata.distribution("tritonclient")
-    path = next(f for f in dist.files if str(f).endswith("grpc/model_config_pb2.py"))
-    spec = importlib.util.spec_from_file_location("triton_model_config_pb2", dist.locate_file(path))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def test_exported_directory_is_a_triton_entry(fusion_dir, camera_dir):
+    for d in (fusion_dir, camera_dir):
+        assert check_triton_entry(d) == []
+        assert f'name: "{d.name}"' in (d / "config.pbtxt").read_text()
 
 
 def test_triton_config_matches_graph(fusion_dir):
     from google.protobuf import text_format
+    from tritonclient.grpc import model_config_pb2 as pb
 
-    pb = _triton_model_config()
     cfg = text_format.Parse((fusion_dir / "config.pbtxt").read_text(), pb.ModelConfig())
-    assert cfg.backend == "onnxruntime" and cfg.max_batch_size == 0
+    assert cfg.backend == "onnxruntime" and cfg.max_batch_size == 0 and cfg.name == fusion_dir.name
     assert (fusion_dir / "1" / cfg.default_model_filename).is_file()
     graph = onnx.load(str(fusion_dir / "1" / "model.onnx")).graph
     types = {onnx.TensorProto.FLOAT: "TYPE_FP32", onnx.TensorProto.INT64: "TYPE_INT64"}
@@ -180,10 +183,14 @@ def test_parity_gate_catches_a_wrong_graph(fusion_dir):
     model = build_model("tiny_fusion", seed=0).eval()
     with torch.no_grad():
         model.pts_bbox_head.cls_branches[-1][-1].bias.add_(0.5)
-    wrapper = DeployModule(strip_for_deploy(model)[0]).eval()
-    with pytest.raises(ExportError, match="cls_logits"):
-        check_parity(wrapper, fusion_dir / m["onnx"]["file"], fusion_dir / "model.ts",
-                     [sample_inputs(model.cfg, num_points=3000)])
+    md = ModelDir.open(fusion_dir)
+    frame = {k: v.numpy() for k, v in sample_inputs(model.cfg, num_points=3000).items()}
+    backends = {"onnxruntime": OrtBackend(fusion_dir / m["onnx"]["file"]), "torchscript": TorchScriptBackend(md)}
+    with pytest.raises(ExportError, match="onnxruntime cls_logits.*torchscript cls_logits"):
+        check_parity(EagerBackend(strip_for_deploy(model)[0]), backends, [frame])
+    good = EagerBackend(strip_for_deploy(build_model("tiny_fusion", seed=0).eval())[0])
+    rows = check_parity(good, backends, [frame])
+    assert rows[0]["onnxruntime.cls_logits.max_abs_err"] <= 1e-4 and rows[0]["torchscript.labels_identical"]
 
 
 def _cli(*args, timeout=600):

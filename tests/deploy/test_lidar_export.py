@@ -1,15 +1,19 @@
 """The whole lidar branch as one ONNX graph (dynamic point count) on stock onnxruntime CPU.
 
-Exported once with 3000 points, then compared with eager PyTorch on other point counts and
-on the awkward cases: duplicate voxels, voxels over the point cap, more occupied voxels than
-the voxel cap, points out of range, non-finite points, no point in range, no point at all.
+Built in the export formulation and exported once with 3000 points, then compared with eager
+PyTorch (the same weights switched to the eager formulation) on other point counts and on the
+awkward cases: duplicate voxels, voxels over the point cap, more occupied voxels than the
+voxel cap, points out of range, non-finite points, no point in range, no point at all.
 """
+import copy
+
 import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
 import torch
 
+from admap.deploy.strip import set_exportable
 from admap.modeling.lidar.branch import LidarBranch
 from admap.modeling.lidar.voxelize import hard_voxelize
 
@@ -53,7 +57,7 @@ def cloud(seed: int, n: int, clusters: int = 30, spread: float = 0.35, outside: 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     torch.manual_seed(0)
-    branch = LidarBranch(VOXELIZE, BACKBONE)
+    branch = LidarBranch(VOXELIZE, BACKBONE, exportable=True)
     g = torch.Generator().manual_seed(0)
     for name, t in branch.state_dict().items():
         if t.dtype.is_floating_point:
@@ -66,7 +70,9 @@ def exported(tmp_path_factory):
                       input_names=["points"], output_names=OUTPUTS,
                       dynamic_shapes={"points": {0: torch.export.Dim("num_points", min=0)}})
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return model, session, onnx.load(str(path))
+    eager = set_exportable(copy.deepcopy(model), False)
+    assert not any(m.exportable for m in eager.modules() if hasattr(m, "exportable"))
+    return eager, session, onnx.load(str(path))
 
 
 def compare(exported, points: np.ndarray) -> dict:
@@ -87,6 +93,8 @@ def compare(exported, points: np.ndarray) -> dict:
 
 def test_graph_is_standard_onnx(exported):
     _, _, proto = exported
+    ops = {node.op_type for node in proto.graph.node}
+    assert "MaxPool" in ops, "strided output sites of the export formulation"
     assert {op.domain for op in proto.opset_import} <= {"", "ai.onnx"}
     assert all(node.domain in ("", "ai.onnx") for node in proto.graph.node)
     assert len(proto.graph.input) == 1

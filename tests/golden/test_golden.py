@@ -1,4 +1,4 @@
-"""Every shared golden fixture reproduced by our modules within its tolerance."""
+"""Every golden fixture (the official code's outputs) reproduced by our modules within its tolerance."""
 import pytest
 
 from admap.golden import run_fixture
@@ -19,3 +19,21 @@ def test_golden_fixture(name, golden_root):
         print(f"{name}: {r.name} max_abs_err={r.max_abs_err:.3e} tol={r.tolerance:g}")
     bad = [r for r in results if not r.ok]
     assert not bad, "; ".join(f"{r.name}: {r.max_abs_err:.3e} > {r.tolerance:g}" for r in bad)
+
+
+def test_repository_copy_matches_its_checksums():
+    """The in-repository fixtures are complete and unmodified (``SHA256SUMS``)."""
+    import hashlib
+
+    from tests import REPO
+
+    root = REPO / "tests" / "fixtures" / "golden"
+    listed = {}
+    for line in (root / "SHA256SUMS").read_text().splitlines():
+        digest, name = line.split(maxsplit=1)
+        listed[name.removeprefix("./")] = digest
+    present = {str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()} - {"SHA256SUMS", "PROVENANCE.md"}
+    assert present == set(listed)
+    assert len(listed) > 50 and any(n.startswith("e2e_fusion_small/") for n in listed)
+    for name, digest in listed.items():
+        assert hashlib.sha256((root / name).read_bytes()).hexdigest() == digest, name

@@ -120,3 +120,52 @@ def test_paper_size_fusion_shapes():
     assert out["pts"].shape == (1, 50, 20, 2) and out["cls_logits"].shape == (1, 50, 3)
     n_params = sum(p.numel() for p in model.parameters())
     assert 60e6 < n_params < 130e6
+
+
+FLAGGED = {"LSSTransform", "Voxelization", "SparseEncoder", "SubMConv3d", "SparseConv3d"}
+
+
+def _flags(model):
+    return [(type(m).__name__, m.exportable) for m in model.modules() if hasattr(m, "exportable")]
+
+
+def test_export_formulation_equals_eager():
+    """``build_model(..., exportable=True)`` and the default eager build (same seed, so the
+    same weights) give the same deploy outputs on the sample frame."""
+    eager = build_model("tiny_fusion", seed=0).eval()
+    export = build_model("tiny_fusion", seed=0, exportable=True).eval()
+    a, b = eager.state_dict(), export.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert {t for t, _ in _flags(export)} == FLAGGED
+    assert all(f for _, f in _flags(export)) and not any(f for _, f in _flags(eager))
+    inputs = sample_inputs(eager.cfg)
+    with torch.no_grad():
+        out_eager, out_export = eager.forward_deploy(**inputs), export.forward_deploy(**inputs)
+    assert out_eager.keys() == out_export.keys()
+    for k in out_eager:
+        if out_eager[k].is_floating_point():
+            torch.testing.assert_close(out_export[k], out_eager[k], rtol=1e-5, atol=1e-5)
+        else:
+            assert torch.equal(out_export[k], out_eager[k]), k
+
+
+def test_set_exportable_flips_every_flagged_layer():
+    """``set_exportable`` switches every layer with two formulations, in place; the deploy
+    copy of ``strip_for_deploy`` is switched to the export one (the model is left as it is)
+    and the eager backend switches its model back."""
+    from admap.deploy.runtime import EagerBackend
+    from admap.deploy.strip import set_exportable, strip_for_deploy
+
+    model = build_model("tiny_fusion", seed=0).eval()
+    n = len(_flags(model))
+    assert n > 10 and {t for t, _ in _flags(model)} == FLAGGED
+    assert set_exportable(model, True) is model
+    assert [f for _, f in _flags(model)] == [True] * n
+    set_exportable(model, False)
+    assert [f for _, f in _flags(model)] == [False] * n
+    stripped = strip_for_deploy(model)[0]
+    assert [f for _, f in _flags(stripped)] == [True] * n
+    assert [f for _, f in _flags(model)] == [False] * n
+    assert not any(f for _, f in _flags(strip_for_deploy(model, exportable=False)[0]))
+    EagerBackend(stripped, threads=torch.get_num_threads())
+    assert [f for _, f in _flags(stripped)] == [False] * n

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from admap.data import decode_frame, lidar2img, preprocess
+from admap.deploy.frame_inputs import camera_scale
 from serve.images import ImageHeaderError, sniff_image
 from serve.predictor import Predictor
 from serve.settings import Settings
@@ -57,11 +58,12 @@ def _resized(files, sizes: dict) -> dict:
 
 
 def test_image_size_rule(predictor):
-    s = predictor.cfg.image_scale
-    assert predictor.camera_scale((900, 1600)) == s
-    assert predictor.camera_scale((450, 800)) == pytest.approx(2 * s)
-    assert predictor.camera_scale((480, 640)) == pytest.approx(s * 900 / 480)
-    assert predictor.camera_scale((1800, 1600)) == pytest.approx(s * 0.5)
+    cfg = predictor.cfg
+    s = cfg.image_scale
+    assert camera_scale(cfg, (900, 1600)) == s
+    assert camera_scale(cfg, (450, 800)) == pytest.approx(2 * s)
+    assert camera_scale(cfg, (480, 640)) == pytest.approx(s * 900 / 480)
+    assert camera_scale(cfg, (1800, 1600)) == pytest.approx(s * 0.5)
 
 
 def test_half_resolution_keeps_the_geometry(predictor, frames):

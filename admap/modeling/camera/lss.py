@@ -5,11 +5,12 @@ frustum features. Splat: frustum points (calibration-dependent geometry) are bin
 official rule ``long((p - (bx - dx/2)) / dx)`` (truncation toward zero), points outside the
 grid are dropped and features sharing a cell are summed. The sum is a static-shape
 ``index_put(accumulate=True)``: out-of-range points go to a dummy cell that is sliced off
-afterwards, so there is no boolean indexing and no branch on tensor values. Traced graphs
-use ``scatter_add`` instead, which the dynamo exporter (``torch.onnx.export(...,
-dynamo=True)``, opset >= 18) writes as ScatterElements(reduction='add'): onnxruntime runs
-ScatterND(reduction='add') in parallel and loses updates to cells shared by many points
-(cells off by up to 1.0 in one run of a few), while its ScatterElements adds in order.
+afterwards, so there is no boolean indexing and no branch on tensor values. The export
+formulation (``exportable=True``, chosen when ``LSSTransform`` is built) uses ``scatter_add``
+instead, which the dynamo exporter (``torch.onnx.export(..., dynamo=True)``, opset >= 18)
+writes as ScatterElements(reduction='add'): onnxruntime runs ScatterND(reduction='add') in
+parallel and loses updates to cells shared by many points, while its ScatterElements adds in
+order. Both formulations run in eager mode and give the same sums up to summation order.
 """
 from __future__ import annotations
 
@@ -20,7 +21,6 @@ from torch import nn
 
 from admap.modeling.camera.depthnet import DepthNet
 from admap.modeling.camera.geometry import camera_vector, create_frustum, frustum_to_lidar, split_rt
-from admap.tracing import exporting
 
 __all__ = ["grid_params", "voxel_cells", "flat_cell_index", "scatter_cells", "bev_pool_sum",
            "LSSTransform"]
@@ -55,17 +55,19 @@ def flat_cell_index(cells: torch.Tensor, kept: torch.Tensor,
     return torch.where(kept, flat, torch.full_like(flat, b * per_batch))
 
 
-def scatter_cells(feats: torch.Tensor, index: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+def scatter_cells(feats: torch.Tensor, index: torch.Tensor, grid: tuple[int, int, int], *,
+                  exportable: bool = False) -> torch.Tensor:
     """Sum rows of feats (B, P, C) into cells given by ``flat_cell_index`` -> (B, nz, ny, nx, C).
 
     Rows routed to the dummy cell are summed there and discarded with it, so dropped points
-    need no feature masking.
+    need no feature masking. ``exportable`` takes ``scatter_add`` (see the module docstring)
+    instead of ``index_put(accumulate=True)``.
     """
     b, p, c = feats.shape
     nx, ny, nz = grid
     rows = b * nz * ny * nx
     out = feats.new_zeros(rows + 1, c)
-    if exporting():
+    if exportable:
         target = index.reshape(-1, 1).expand(b * p, c)
         out = out.scatter_add(0, target, feats.reshape(b * p, c))
     else:
@@ -74,14 +76,15 @@ def scatter_cells(feats: torch.Tensor, index: torch.Tensor, grid: tuple[int, int
 
 
 def bev_pool_sum(feats: torch.Tensor, geom: torch.Tensor, dx: torch.Tensor, bx: torch.Tensor,
-                 grid: tuple[int, int, int]) -> torch.Tensor:
+                 grid: tuple[int, int, int], *, exportable: bool = False) -> torch.Tensor:
     """Sum-pool point features into a BEV grid.
 
     feats (B, P, C), geom (B, P, 3) lidar xyz; grid = (nx, ny, nz). Returns
     (B, nz, ny, nx, C). Points outside the grid are dropped; duplicates accumulate.
+    ``exportable`` picks the formulation of ``scatter_cells``.
     """
     cells, kept = voxel_cells(geom, dx, bx, grid)
-    return scatter_cells(feats, flat_cell_index(cells, kept, grid), grid)
+    return scatter_cells(feats, flat_cell_index(cells, kept, grid), grid, exportable=exportable)
 
 
 def _downsample_block(channels: int) -> nn.Sequential:
@@ -100,21 +103,24 @@ class LSSTransform(nn.Module):
     depth bins. ``forward`` returns a dict with ``bev`` (B, C, ny/ds, nx/ds), ``depth``
     (B, N, D, fH, fW), ``mlp_input`` (B, N, 22), ``geom`` (B, N, D, fH, fW, 3) and
     ``bev_pooled`` (B, C*nz, ny, nx) (z-major channels, official (0, 1, 3, 2) layout).
+
+    ``exportable`` picks the formulation of the BEV sum (see the module docstring).
+    ``loss_depth_weight`` and ``grid_config`` are accepted for config compatibility and
+    unused (there is no depth loss here); ``depthnet_cfg`` goes to ``DepthNet``.
     """
 
     def __init__(self, in_channels: int, out_channels: int, feat_down_sample: int,
                  pc_range: Sequence[float], voxel_size: Sequence[float],
                  dbound: Sequence[float], downsample: int = 2, loss_depth_weight: float = 3.0,
-                 depthnet_cfg: dict | None = None, grid_config: dict | None = None):
+                 depthnet_cfg: dict | None = None, grid_config: dict | None = None,
+                 exportable: bool = False):
         super().__init__()
-        self.in_channels = in_channels
+        self.exportable = bool(exportable)
         self.C = out_channels
         self.feat_down_sample = feat_down_sample
         self.pc_range = tuple(float(v) for v in pc_range)
         self.voxel_size = tuple(float(v) for v in voxel_size)
         self.dbound = tuple(float(v) for v in dbound)
-        self.loss_depth_weight = loss_depth_weight
-        self.grid_config = grid_config
         dx, bx, nx = grid_params(self.pc_range, self.voxel_size)
         self.dx = nn.Parameter(dx, requires_grad=False)
         self.bx = nn.Parameter(bx, requires_grad=False)
@@ -158,7 +164,7 @@ class LSSTransform(nn.Module):
 
         feats = depth.unsqueeze(-1) * context.permute(0, 2, 3, 1).unsqueeze(1)
         pooled = bev_pool_sum(feats.reshape(b, -1, self.C), geom.reshape(b, -1, 3),
-                              self.dx, self.bx, self.grid)
+                              self.dx, self.bx, self.grid, exportable=self.exportable)
         nx, ny, nz = self.grid
         bev_pooled = pooled.permute(0, 1, 4, 2, 3).reshape(b, nz * self.C, ny, nx)
         return dict(bev=self.downsample(bev_pooled), depth=depth.view(b, n, self.D, fh, fw),

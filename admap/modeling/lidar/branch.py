@@ -19,12 +19,14 @@ class LidarBranch(nn.Module):
         voxelize: official ``Voxelization`` kwargs (max_num_points, point_cloud_range,
             voxel_size, max_voxels=(train, test)).
         backbone: official ``SparseEncoder`` kwargs (``type`` is ignored).
+        exportable: build the voxelizer and the encoder in their export formulation
+            (see ``admap.deploy.strip.set_exportable``).
     """
 
-    def __init__(self, voxelize: dict, backbone: dict):
+    def __init__(self, voxelize: dict, backbone: dict, exportable: bool = False):
         super().__init__()
-        self.voxelize = Voxelization(**voxelize)
-        self.backbone = SparseEncoder(**backbone)
+        self.voxelize = Voxelization(**voxelize, exportable=exportable)
+        self.backbone = SparseEncoder(**backbone, exportable=exportable)
 
     def voxel_features(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,), in (x, y, z)

@@ -15,32 +15,40 @@ border, so taps need no bounds test) gives, for every output site, the (M_out, K
 input rows (absent taps point to an appended zero row); the gathered (M_out, K * Cin) block
 is multiplied by the weight reshaped to (K * Cin, Cout). Taps are listed plane by plane
 along the last kernel axis (z for this encoder). Strided output sites are the lookup's
-occupancy OR-reduced over the taps with strided slices. There is no scatter-add: the only
-scatters write unique indices (lookup grids, inverse permutations), so results are exact
-and deterministic in PyTorch and after ONNX export, and site counts stay data dependent
+occupancy OR-reduced over each kernel window. There is no scatter-add: the only scatters
+write unique indices (lookup grids, inverse permutations), so results are exact and
+deterministic in PyTorch and after ONNX export, and site counts stay data dependent
 (``NonZero``) without any branch on tensor values.
 
 Output sites are grouped by the span of kernel planes that hold an active input: a site on
 top of a surface has nothing above it, so its group gathers and multiplies only the planes
-at and below it, which skips about a third of the padded work on lidar scans. Eager
-inference does it with a ``TapPlan`` (blocks gathered into one reused buffer, fused
-epilogue, see ``planned_matmul``), exported graphs with ``span_groups``; training keeps the
-single padded block.
+at and below it, which skips the padded work of the absent planes.
+
+Each conv has two formulations, chosen when it is built (``exportable``; a built model
+switches with ``admap.deploy.strip.set_exportable``), never from the tracing state:
+
+* eager (``exportable=False``): strided output sites by OR-ing strided slices, plane-span
+  groups from a ``TapPlan`` run by ``admap.modeling.kernels.planned_matmul`` (blocks
+  gathered into one reused buffer, fused epilogue, int32 rule tables);
+* export (``exportable=True``): strided output sites by a 3-D max pool, the unmerged
+  plane-span groups of ``span_groups`` (``NonZero`` rows, one GEMM each), int64 rules.
+  Plain torch ops, so it also runs in eager mode (that is how both are tested).
+
+Training (a gradient needed) with the eager formulation keeps the single padded block of
+``gather_matmul``, which has autograd.
 
 Weights keep the layout of the spconv copy vendored by mmdet3d: (k0, k1, k2, Cin, Cout).
 """
 from __future__ import annotations
 
 import math
-import threading
-import weakref
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from admap.tracing import exporting
+from admap.modeling import kernels
 
 Int3 = tuple[int, int, int]
 
@@ -164,7 +172,7 @@ def plane_span_group(rules: Tensor, num_inputs: int, planes: int) -> Tensor:
 
 
 class TapPlan:
-    """A rule table split for eager inference: output rows grouped by the span of kernel
+    """A rule table split for the eager formulation: output rows grouped by the span of kernel
     planes (along k2) that hold an active input; each group gathers and multiplies only
     the taps of its span, a contiguous range of the plane-major taps.
 
@@ -210,18 +218,20 @@ def _border(kernel: Int3, padding: Int3, dilation: Int3) -> Int3:
 
 
 def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padding: Int3,
-                          dilation: Int3) -> tuple[Tensor, Int3]:
+                          dilation: Int3, *, exportable: bool = False) -> tuple[Tensor, Int3]:
     """Active output sites of a sparse conv, (M_out, 4) in row-major order, and their grid.
 
     Every cell ``p_out`` whose window ``p_out * stride - padding + k * dilation`` holds an
-    active input: the occupancy of the bordered lookup grid OR-reduced over the taps, one
-    axis at a time, with strided slices.
+    active input: the occupancy of the bordered lookup grid OR-reduced over the taps. The
+    eager formulation reduces one axis at a time with strided slices, the export
+    formulation (``exportable``) with one 3-D max pool (``_pooled_output_coords``); both
+    list the same sites in the same order.
     """
     out_shape = conv_output_shape(source.spatial_shape, kernel, stride, padding, dilation)
     border = _border(kernel, padding, dilation)
     occ = source.lookup(border).reshape(source.batch_size, *source.padded_shape(border)) \
         < source.coords.shape[0]
-    if exporting() and min(out_shape) > 0:
+    if exportable and min(out_shape) > 0:
         return _pooled_output_coords(occ, border, out_shape, kernel, stride, padding, dilation), out_shape
     for axis in (2, 1, 0):
         start = border[axis] - padding[axis]
@@ -238,10 +248,10 @@ def strided_output_coords(source: SparseTensor, kernel: Int3, stride: Int3, padd
 
 def _pooled_output_coords(occ: Tensor, border: Int3, out_shape: Int3, kernel: Int3, stride: Int3,
                           padding: Int3, dilation: Int3) -> Tensor:
-    """``strided_output_coords`` for traced graphs: the OR over each window is a 3-D max
-    pool of the float occupancy, which ONNX Runtime runs (cast included) about four times
-    faster than the strided ``Slice`` s of the eager formulation; eager PyTorch runs it
-    several times slower than the slices."""
+    """``strided_output_coords`` of the export formulation: the OR over each window is a 3-D
+    max pool of the float occupancy, which ONNX Runtime runs (cast included) faster than the
+    strided ``Slice`` s of the eager formulation, while eager PyTorch runs it slower than the
+    slices (measurements in the README)."""
     window = tuple(b - p for b, p in zip(border, padding))
     extent = tuple((o - 1) * s + (k - 1) * d + 1 for o, s, k, d in zip(out_shape, stride, kernel, dilation))
     occ = occ[(slice(None),) + tuple(slice(w, w + e) for w, e in zip(window, extent))]
@@ -249,28 +259,21 @@ def _pooled_output_coords(occ: Tensor, border: Int3, out_shape: Int3, kernel: In
     return torch.nonzero(hit[:, 0] > 0)
 
 
-GATHER_BLOCK_ELEMENTS = 1 << 21
-
-
-def _blocks(width: int) -> int:
-    """Rows per gathered block of ``width`` elements a row: the block stays in cache (about
-    twice as fast as one huge block)."""
-    return max(128, GATHER_BLOCK_ELEMENTS // width)
-
-
-def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
+def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor, *,
+                  exportable: bool = False) -> Tensor:
     """sum_k features[rules[:, k]] @ weight[k] with absent taps (index M) reading zeros.
 
-    ``weight`` is (K, Cin, Cout). The gathered (rows, K * Cin) block feeds one GEMM. In
-    eager mode the output rows are processed in chunks (``GATHER_BLOCK_ELEMENTS``);
-    traced or exported graphs use one block, since their row count is symbolic.
+    ``weight`` is (K, Cin, Cout). The gathered (rows, K * Cin) block feeds one GEMM. The
+    eager formulation processes the output rows in cache-sized chunks
+    (``admap.modeling.kernels.block_rows``); the export formulation (``exportable``) uses
+    one block, since the row count of a traced graph is symbolic.
     """
     k, cin, cout = weight.shape
     rows = torch.cat([features, features.new_zeros(1, cin)])
     w = weight.reshape(k * cin, cout)
     m = rules.shape[0]
-    step = _blocks(k * cin)
-    if exporting() or m <= step:
+    step = kernels.block_rows(k * cin)
+    if exportable or m <= step:
         return rows.index_select(0, rules.reshape(-1)).reshape(m, k * cin) @ w
     parts = [rows.index_select(0, rules[i:i + step].reshape(-1)).reshape(-1, k * cin) @ w
              for i in range(0, m, step)]
@@ -278,7 +281,7 @@ def gather_matmul(features: Tensor, rules: Tensor, weight: Tensor) -> Tensor:
 
 
 def span_groups(rules: Tensor, num_inputs: int, planes: int) -> tuple[list, Tensor | None]:
-    """The ``TapPlan`` grouping written for traced graphs: every (first, last) plane span is
+    """The ``TapPlan`` grouping of the export formulation: every (first, last) plane span is
     a group (possibly empty, no merging), as ``(rows, tap0, tap1, rules)`` with the rows
     from ``NonZero``; returns the groups and the inverse of their concatenated row order.
     One plane gives a single full group and no inverse."""
@@ -325,142 +328,26 @@ def grouped_matmul(features: Tensor, groups: list, inverse: Tensor | None, weigh
     return out
 
 
-def _onednn_linear():
-    """oneDNN's fp32 linear with a fused ReLU (``torch.ops.mkldnn._linear_pointwise``) and
-    its weight pre-packing, or None where this PyTorch build lacks them or they do not
-    reproduce a small matmul (then MKL's GEMM is used everywhere)."""
-    try:
-        if not torch.backends.mkldnn.is_available():
-            return None
-        linear = torch.ops.mkldnn._linear_pointwise.default
-        pack = torch.ops.mkldnn._reorder_linear_weight.default
-        a, w = torch.linspace(-1, 1, 24).reshape(3, 8), torch.linspace(1, -1, 16).reshape(2, 8)
-        got = linear(a, pack(w, 3), torch.zeros(2), "relu", [None], "")
-        if not torch.allclose(got, torch.relu(a @ w.t()), rtol=1e-5, atol=1e-6):
-            return None
-        return linear, pack
-    except (AttributeError, RuntimeError, TypeError):
-        return None
-
-
-def _onednn_min_channels() -> int:
-    """Output width from which eager GEMMs use oneDNN: 64 on AVX-512 CPUs, where oneDNN beat
-    MKL over two threads at 64+ channels (306-340 vs 243-292 GFLOP/s on a Xeon); none
-    elsewhere, since on an AVX2 EPYC the encoder ran 5-15 % faster with MKL throughout."""
-    try:
-        wide = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
-    except (AttributeError, RuntimeError):
-        wide = False
-    return 64 if wide else 1 << 30
-
-
-ONEDNN_LINEAR = _onednn_linear()
-ONEDNN_MIN_CHANNELS = _onednn_min_channels()
-ONEDNN_MIN_ROWS = 1024
-
-
-def _zero_padded(features: Tensor) -> Tensor:
-    """``features`` with an appended zero row (the target of absent taps): the storage of a
-    ``planned_matmul`` output already has it, anything else is copied."""
-    base = features._base
-    if base is not None and base.dim() == 2 and base.shape[0] == features.shape[0] + 1 \
-            and base.shape[1] == features.shape[1] and base.data_ptr() == features.data_ptr() \
-            and base.is_contiguous() and not bool(base[-1].any()):
-        return base
-    return torch.cat([features, features.new_zeros(1, features.shape[1])])
-
-
-def _padded_empty(like: Tensor, rows: int, cols: int) -> Tensor:
-    out = like.new_empty(rows + 1, cols)
-    out[rows].zero_()
-    return out
-
-
-_WORKSPACE = threading.local()
-
-
-def _workspace(like: Tensor, numel: int) -> Tensor:
-    """A per-thread scratch buffer of at least ``numel`` elements, reused by every conv: the
-    gather blocks are the largest allocations of an encoder pass, and allocating them afresh
-    makes the allocator map and fault in new pages for each conv."""
-    buffers = _WORKSPACE.__dict__.setdefault("buffers", {})
-    key = (like.dtype, like.device)
-    buf = buffers.get(key)
-    if buf is None or buf.numel() < numel:
-        buf = buffers[key] = like.new_empty(max(numel, 1))
-    return buf[:numel]
-
-
-def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor | None = None,
-                   residual: Tensor | None = None, relu: bool = False,
-                   packed: dict | None = None) -> Tensor:
-    """``relu(gather_matmul(...) + bias + residual)`` over a ``TapPlan``, for eager inference
-    (it writes through ``out=``, so it has no autograd).
-
-    Every block is gathered into one reused buffer and multiplied straight into its rows of
-    the output, each group with only the weight taps of its span; bias, residual and ReLU are
-    applied to the block while it is in cache. Wide outputs use oneDNN's GEMM on AVX-512
-    CPUs, where it scales better than MKL's over two threads at 64+ channels. The result is
-    a view of storage with a zero row after it, which the next conv gathers from without a
-    copy. ``packed`` keeps oneDNN's packed weights per tap span across calls (the caller
-    clears it when the weight changes).
-    """
-    k, cin, cout = weight.shape
-    table = _zero_padded(features)
-    store = _padded_empty(features, plan.rows, cout)
-    out = store[:plan.rows]
-    sizes = [min(b - a, _blocks((hi - lo) * cin)) * (hi - lo) for a, b, lo, hi, _ in plan.groups]
-    buf = _workspace(features, max(sizes, default=0) * cin).view(-1, cin)
-    zero = features.new_zeros(cout) if bias is None else bias
-    for a, b, lo, hi, rules in plan.groups:
-        kc = (hi - lo) * cin
-        w = weight[lo:hi].reshape(kc, cout)
-        onednn = ONEDNN_LINEAR is not None and cout >= ONEDNN_MIN_CHANNELS and b - a >= ONEDNN_MIN_ROWS
-        step = _blocks(kc)
-        if onednn:
-            linear, pack = ONEDNN_LINEAR
-            wp = None if packed is None else packed.get((lo, hi))
-            if wp is None:
-                wp = pack(w.t().contiguous(), step)
-                if packed is not None:
-                    packed[(lo, hi)] = wp
-            w = wp
-        for i in range(0, b - a, step):
-            idx = rules[i:i + step].reshape(-1)
-            block = torch.index_select(table, 0, idx, out=buf[:idx.numel()]).view(-1, kc)
-            dst = out[a + i:a + i + block.shape[0]]
-            if onednn:
-                fuse = "relu" if relu and residual is None else "none"
-                dst.copy_(linear(block, w, zero, fuse, [None] if fuse == "relu" else [], ""))
-            else:
-                torch.addmm(zero, block, w, out=dst)
-            if residual is not None:
-                dst.add_(residual[a + i:a + i + block.shape[0]] if plan.order is None
-                         else residual.index_select(0, plan.order[a + i:a + i + block.shape[0]]))
-            if relu and (residual is not None or not onednn):
-                dst.relu_()
-    if plan.inverse is None:
-        return out
-    final = _padded_empty(features, plan.rows, cout)
-    torch.index_select(out, 0, plan.inverse, out=final[:plan.rows])
-    return final[:plan.rows]
-
-
-_PACKED: "weakref.WeakKeyDictionary[nn.Module, tuple]" = weakref.WeakKeyDictionary()
-
-
 class SparseModule(nn.Module):
     """Marker for modules that take and return a ``SparseTensor``."""
 
 
-class _SparseConvNd(SparseModule):
+class SparseConvNd(SparseModule):
+    """Base of the sparse convs: spconv's constructor arguments and weight layout.
+
+    ``exportable`` picks the formulation (see the module docstring): False for eager
+    inference and training, True for a model that is traced or exported. ``indice_key`` is
+    accepted for config compatibility; rule tables are shared through ``SparseTensor.cache``.
+    """
+
     subm = False
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int | Sequence[int] = 3,
                  stride: int | Sequence[int] = 1, padding: int | Sequence[int] = 0,
                  dilation: int | Sequence[int] = 1, bias: bool = False,
-                 indice_key: str | None = None):
+                 indice_key: str | None = None, exportable: bool = False):
         super().__init__()
+        self.exportable = bool(exportable)
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = _triple(kernel_size)
@@ -481,7 +368,8 @@ class _SparseConvNd(SparseModule):
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
 
-    def _geometry(self) -> tuple:
+    def geometry(self) -> tuple:
+        """``(kernel_size, stride, padding, dilation)``, as triples."""
         return (self.kernel_size, self.stride, self.padding, self.dilation)
 
     def forward(self, x: SparseTensor, scale: Tensor | None = None, shift: Tensor | None = None,
@@ -489,7 +377,7 @@ class _SparseConvNd(SparseModule):
         """``relu(conv(x) * scale + shift + residual)``: the conv, optionally followed by a
         per-channel affine (an eval-mode BatchNorm folded into the weight columns), a
         residual add of output-site features and a ReLU."""
-        geom = self._geometry()
+        geom = self.geometry()
         w = plane_major_weight(self.weight)
         bias = self.bias
         if scale is not None:
@@ -497,8 +385,8 @@ class _SparseConvNd(SparseModule):
             bias = shift if bias is None else bias * scale + shift
         elif shift is not None:
             bias = shift if bias is None else bias + shift
-        planned = not exporting() and not (torch.is_grad_enabled()
-                                           and (w.requires_grad or x.features.requires_grad))
+        needs_grad = torch.is_grad_enabled() and (w.requires_grad or x.features.requires_grad)
+        planned = not self.exportable and not needs_grad
         dtype = torch.int32 if planned else torch.long
         if self.subm:
             out_coords, out_shape, cache = x.coords, x.spatial_shape, x.cache
@@ -507,13 +395,13 @@ class _SparseConvNd(SparseModule):
                 cache[key] = tap_rules(x.coords, x, *geom, dtype=dtype)
             rules = cache[key]
         else:
-            out_coords, out_shape = strided_output_coords(x, *geom)
+            out_coords, out_shape = strided_output_coords(x, *geom, exportable=self.exportable)
             rules, cache = tap_rules(out_coords, x, *geom, dtype=dtype), None
         if planned:
             plan = self._plan(x, ("plan",) + geom, TapPlan, rules)
-            feats = planned_matmul(x.features, plan, w, bias, residual, relu,
-                                   self._packed_weights(scale))
-        elif exporting():
+            feats = kernels.planned_matmul(x.features, plan, w, bias, residual, relu,
+                                           kernels.packed_weights(self, self.weight, scale))
+        elif self.exportable:
             plan = self._plan(x, ("span_groups",) + geom, span_groups, rules)
             feats = grouped_matmul(x.features, *plan, w, bias, residual, relu)
         else:
@@ -536,27 +424,17 @@ class _SparseConvNd(SparseModule):
                 x.cache[key] = plan
         return plan
 
-    def _packed_weights(self, scale: Tensor | None) -> dict:
-        """Cache of oneDNN-packed weights for eager inference, valid while the weight and the
-        folded BatchNorm scale are unchanged (in-place updates bump ``_version``)."""
-        key = (self.weight.data_ptr(), self.weight._version,
-               None if scale is None else tuple(scale.tolist()))
-        cache = _PACKED.get(self)
-        if cache is None or cache[0] != key:
-            cache = _PACKED[self] = (key, {})
-        return cache[1]
-
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
                 f"stride={self.stride}, padding={self.padding}, dilation={self.dilation}, "
-                f"bias={self.bias is not None}")
+                f"bias={self.bias is not None}, exportable={self.exportable}")
 
 
-class SubMConv3d(_SparseConvNd):
+class SubMConv3d(SparseConvNd):
     """Submanifold sparse conv: outputs only at the active input sites."""
 
     subm = True
 
 
-class SparseConv3d(_SparseConvNd):
+class SparseConv3d(SparseConvNd):
     """Regular (strided) sparse conv: outputs at every site reached by an active input."""

@@ -12,6 +12,10 @@ Structure (keys as in the official state_dict):
 
 BatchNorm is BN1d(eps=1e-3, momentum=0.01) over active sites. The output is the dense
 map (B, C * Z', X', Y') with channel index ``c * Z' + z`` (coordinates are x, y, z).
+
+``exportable`` (constructor argument, passed down to every sparse conv) picks the eager or
+the export formulation of the convs (``admap.modeling.lidar.sparse_conv``) and whether the
+input sites are sorted first (eager only).
 """
 from __future__ import annotations
 
@@ -20,11 +24,9 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from admap.modeling.lidar.sparse_conv import SparseConv3d, SparseModule, SparseTensor, SubMConv3d, _SparseConvNd, linear_index
-from admap.tracing import exporting
+from admap.modeling.lidar.sparse_conv import SparseConv3d, SparseConvNd, SparseModule, SparseTensor, SubMConv3d, linear_index
 
 _CONVS = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d}
-SORT_INPUT_SITES = True
 
 
 class SparseSequential(nn.Sequential, SparseModule):
@@ -36,7 +38,7 @@ class SparseSequential(nn.Sequential, SparseModule):
         while i < len(layers):
             layer = layers[i]
             nxt = layers[i + 1] if i + 1 < len(layers) else None
-            affine = nxt.folded() if isinstance(layer, _SparseConvNd) and isinstance(nxt, SparseBatchNorm) \
+            affine = nxt.folded() if isinstance(layer, SparseConvNd) and isinstance(nxt, SparseBatchNorm) \
                 else None
             if affine is not None:
                 relu = i + 2 < len(layers) and isinstance(layers[i + 2], nn.ReLU)
@@ -68,8 +70,8 @@ class SparseBatchNorm(nn.BatchNorm1d):
 
     def folded(self) -> tuple[Tensor, Tensor] | None:
         """``(scale, shift)`` to fold into the preceding conv's weight columns: only in eval
-        mode (running statistics); None otherwise, so training stays exact. Exported graphs
-        fold too: the scaled weight depends on initializers only, so ONNX Runtime computes it
+        mode (running statistics); None otherwise, so training stays exact. The export
+        formulation folds too: the scaled weight depends on initializers only, so ONNX Runtime computes it
         once when the session is created."""
         if self.training or not self.track_running_stats:
             return None
@@ -92,13 +94,16 @@ def _bn(channels: int, norm_cfg: dict) -> SparseBatchNorm:
 
 def make_sparse_convmodule(in_channels: int, out_channels: int, kernel_size, norm_cfg: dict,
                            stride=1, padding=0, conv_type: str = "SubMConv3d",
-                           order: Sequence[str] = ("conv", "norm", "act")) -> SparseSequential:
-    """Conv / norm / activation in the given order (norm always on ``out_channels``)."""
+                           order: Sequence[str] = ("conv", "norm", "act"),
+                           exportable: bool = False) -> SparseSequential:
+    """Conv / norm / activation in the given order (norm always on ``out_channels``); the
+    conv in the formulation ``exportable`` picks."""
     layers = []
     for name in order:
         if name == "conv":
             layers.append(_CONVS[conv_type](in_channels, out_channels, kernel_size,
-                                            stride=stride, padding=padding, bias=False))
+                                            stride=stride, padding=padding, bias=False,
+                                            exportable=exportable))
         elif name == "norm":
             layers.append(_bn(out_channels, norm_cfg))
         elif name == "act":
@@ -111,11 +116,11 @@ def make_sparse_convmodule(in_channels: int, out_channels: int, kernel_size, nor
 class SparseBasicBlock(SparseModule):
     """ResNet basic block of two SubM 3x3x3 convs with BN, identity shortcut."""
 
-    def __init__(self, inplanes: int, planes: int, norm_cfg: dict):
+    def __init__(self, inplanes: int, planes: int, norm_cfg: dict, exportable: bool = False):
         super().__init__()
-        self.conv1 = SubMConv3d(inplanes, planes, 3, padding=1, bias=False)
+        self.conv1 = SubMConv3d(inplanes, planes, 3, padding=1, bias=False, exportable=exportable)
         self.bn1 = _bn(planes, norm_cfg)
-        self.conv2 = SubMConv3d(planes, planes, 3, padding=1, bias=False)
+        self.conv2 = SubMConv3d(planes, planes, 3, padding=1, bias=False, exportable=exportable)
         self.bn2 = _bn(planes, norm_cfg)
         self.relu = nn.ReLU(inplace=True)
 
@@ -131,7 +136,10 @@ class SparseBasicBlock(SparseModule):
 
 
 class SparseEncoder(nn.Module):
-    """Sparse encoder for SECOND, official constructor arguments and state_dict keys."""
+    """Sparse encoder for SECOND, official constructor arguments and state_dict keys.
+
+    ``exportable`` picks the formulation of every sparse conv and of the input-site sort
+    (see the module docstring)."""
 
     def __init__(self, in_channels: int, sparse_shape: Sequence[int],
                  order: Sequence[str] = ("conv", "norm", "act"),
@@ -139,7 +147,7 @@ class SparseEncoder(nn.Module):
                  output_channels: int = 128,
                  encoder_channels=((16,), (32, 32, 32), (64, 64, 64), (64, 64, 64)),
                  encoder_paddings=((1,), (1, 1, 1), (1, 1, 1), ((0, 1, 1), 1, 1)),
-                 block_type: str = "conv_module", **unused):
+                 block_type: str = "conv_module", exportable: bool = False, **unused):
         super().__init__()
         unused.pop("type", None)
         if unused:
@@ -150,6 +158,7 @@ class SparseEncoder(nn.Module):
         if len(order) != 3 or set(order) != {"conv", "norm", "act"}:
             raise ValueError(f"order must be a permutation of conv/norm/act, got {order}")
         norm_cfg = dict(type="BN1d", eps=1e-3, momentum=0.01) if norm_cfg is None else norm_cfg
+        self.exportable = bool(exportable)
         self.sparse_shape = [int(s) for s in sparse_shape]
         self.in_channels = in_channels
         self.order = order
@@ -160,7 +169,7 @@ class SparseEncoder(nn.Module):
 
         self.conv_input = make_sparse_convmodule(
             in_channels, base_channels, 3, norm_cfg, padding=1, conv_type="SubMConv3d",
-            order=order if order[0] == "conv" else ("conv",))
+            order=order if order[0] == "conv" else ("conv",), exportable=exportable)
         self.encoder_layers = SparseSequential()
         channels = base_channels
         last = len(encoder_channels) - 1
@@ -170,31 +179,36 @@ class SparseEncoder(nn.Module):
                 padding = tuple(encoder_paddings[i])[j]
                 if block_type == "conv_module" and i != 0 and j == 0:
                     blocks.append(make_sparse_convmodule(channels, out_ch, 3, norm_cfg, stride=2,
-                                                         padding=padding, conv_type="SparseConv3d"))
+                                                         padding=padding, conv_type="SparseConv3d",
+                                                         exportable=exportable))
                 elif block_type == "basicblock" and j == len(stage) - 1 and i != last:
                     blocks.append(make_sparse_convmodule(channels, out_ch, 3, norm_cfg, stride=2,
-                                                         padding=padding, conv_type="SparseConv3d"))
+                                                         padding=padding, conv_type="SparseConv3d",
+                                                         exportable=exportable))
                 elif block_type == "basicblock":
-                    blocks.append(SparseBasicBlock(out_ch, out_ch, norm_cfg))
+                    blocks.append(SparseBasicBlock(out_ch, out_ch, norm_cfg, exportable=exportable))
                 else:
                     blocks.append(make_sparse_convmodule(channels, out_ch, 3, norm_cfg,
-                                                         padding=padding, conv_type="SubMConv3d"))
+                                                         padding=padding, conv_type="SubMConv3d",
+                                                         exportable=exportable))
                 channels = out_ch
             self.encoder_layers.add_module(f"encoder_layer{i + 1}", SparseSequential(*blocks))
         self.conv_out = make_sparse_convmodule(channels, output_channels, (1, 1, 3), norm_cfg,
                                                stride=(1, 1, 2), padding=0,
-                                               conv_type="SparseConv3d")
+                                               conv_type="SparseConv3d", exportable=exportable)
 
     def forward_sparse(self, voxel_features: Tensor, coors: Tensor, batch_size: int) -> SparseTensor:
         """Run all sparse layers; ``coors`` (M, 4) are [b, x, y, z].
 
-        Eager mode first sorts the sites in grid order (the order every strided conv
-        produces, and the voxelizer's ``order="grid"``; sites already in it are left as
+        The eager formulation first sorts the sites in grid order (the order every strided
+        conv produces, and the voxelizer's ``order="grid"``; sites already in it are left as
         they are), so that neighbouring sites, and the rows each block gathers, lie close
-        in memory; the dense output does not depend on the order.
+        in memory; the dense output does not depend on the order. The export formulation
+        takes the sites as given: the already-sorted test is a branch on tensor values, which a
+        graph cannot hold.
         """
         coors = coors.long()
-        if SORT_INPUT_SITES and not exporting() and coors.shape[0] > 1:
+        if not self.exportable and coors.shape[0] > 1:
             cells = linear_index(coors, self.sparse_shape)
             if not bool((cells[1:] > cells[:-1]).all()):
                 order = torch.argsort(cells)

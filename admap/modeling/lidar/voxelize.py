@@ -16,11 +16,17 @@ Rules (identical to the official CUDA kernel and the intended CPU kernel):
   order (the official output) or, with ``order="grid"``, the same voxels in (x, y, z) grid
   order, the site order the sparse encoder works in.
 
-The implementation is one stable sort of the linear voxel keys followed by cumsums and
-gathers: no Python loop over points or voxels, no scatter with duplicate indices, no
-branch on tensor values, so it exports into one ONNX graph whose voxel count is data
-dependent (``NonZero``). Eager mode takes a shorter path with the same rules (see
-``_SortedVoxels``).
+Two formulations of the same rules, chosen by the caller (``exportable``, which
+``Voxelization`` takes when it is built), never from the tracing state:
+
+* export (``exportable=True``): one stable sort of the linear voxel keys followed by cumsums
+  and gathers: no Python loop over points or voxels, no scatter with duplicate indices, no
+  branch on tensor values, so it exports into one ONNX graph whose voxel count is data
+  dependent (``NonZero``); the stable sort is written so that any ONNX sort gives its order.
+  Plain torch ops, so it runs in eager mode too;
+* eager (``exportable=False``): a shorter path in fewer passes (see ``_SortedVoxels``),
+  used while the linear keys are exact in float32; larger grids take the export path with a
+  native stable sort.
 """
 from __future__ import annotations
 
@@ -32,8 +38,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from admap.tracing import exporting
-
 
 def grid_size(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> list[int]:
     """Voxel grid size per axis, rounded in float32 as the official op does."""
@@ -42,10 +46,10 @@ def grid_size(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -
     return [int(v) for v in np.round((rng[3:] - rng[:3]) / vs)]
 
 
-def _traced_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float],
+def _export_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float],
                  point_cloud_range: Sequence[float]) -> tuple[Tensor, Tensor]:
     """Int64 linear keys ``(x * gy + y) * gz + z`` of the points' cells and the mask of kept
-    points (cell inside the grid, every channel finite), for traced graphs.
+    points (cell inside the grid, every channel finite), for the export formulation.
 
     Each axis is one 1-D column with scalar constants, which ONNX Runtime runs on its fast
     elementwise paths (broadcasting over an (N, 3) block ran several times slower). The
@@ -70,25 +74,27 @@ def _traced_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float
 
 def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
                   point_cloud_range: Sequence[float], max_num_points: int,
-                  max_voxels: int, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
+                  max_voxels: int, order: str = "appearance", *,
+                  exportable: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Group points into voxels with the official first-appearance rules.
 
     Args:
         points: (N, C) float32, the first three channels are x, y, z.
         order: ``"appearance"`` (official) or ``"grid"``: the same voxels sorted by (x, y, z).
+        exportable: take the export formulation (see the module docstring).
     Returns:
         voxels (M, max_num_points, C) zero padded, coors (M, 3) int64 (x, y, z),
         num_points (M,) int64; M = min(occupied voxels, max_voxels).
     """
-    points, eager = _prepare(points, voxel_size, point_cloud_range, order)
+    points, eager = _prepare(points, voxel_size, point_cloud_range, order, exportable)
     if eager:
         return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points,
                                     max_voxels, order)
     gx, gy, gz = dims = grid_size(point_cloud_range, voxel_size)
-    key, keep = _traced_keys(points, dims, voxel_size, point_cloud_range)
+    key, keep = _export_keys(points, dims, voxel_size, point_cloud_range)
 
     idx = torch.nonzero(keep)[:, 0]
-    skey, spos = _stable_sort(key.index_select(0, idx), gx * gy * gz)
+    skey, spos = _stable_sort(key.index_select(0, idx), gx * gy * gz, exportable)
     sorted_idx = idx.index_select(0, spos)
 
     is_start = skey != torch.cat([skey.new_full((1,), -1), skey])[:-1]
@@ -115,8 +121,8 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
 
 
 class _SortedVoxels:
-    """The eager front half of hard voxelization: kept points sorted by voxel key, ties in
-    input order.
+    """The front half of the eager formulation of hard voxelization: kept points sorted by
+    voxel key, ties in input order.
 
     ``src`` the point index of each sorted point; ``keys``/``starts``/``sizes`` the runs
     of equal int32 keys (one per occupied voxel, in grid order).
@@ -178,7 +184,7 @@ def _eager_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float]
 def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
                          point_cloud_range: Sequence[float], max_num_points: int,
                          max_voxels: int, order: str) -> tuple[Tensor, Tensor, Tensor]:
-    """``hard_voxelize`` in eager mode: the same float32 cells and rules in fewer, faster
+    """``hard_voxelize``, eager formulation: the same float32 cells and rules in fewer, faster
     passes (``_SortedVoxels``); the voxel slots are filled by one gather + ``index_copy_``
     of the used slots only."""
     sv = _SortedVoxels(points, voxel_size, point_cloud_range)
@@ -198,7 +204,7 @@ def _hard_voxelize_eager(points: Tensor, voxel_size: Sequence[float],
 def _voxel_means_eager(points: Tensor, voxel_size: Sequence[float],
                        point_cloud_range: Sequence[float], max_num_points: int,
                        max_voxels: int, order: str) -> tuple[Tensor, Tensor, Tensor]:
-    """``hard_voxelize`` + ``voxel_mean`` in eager mode without the padded voxels: one
+    """``hard_voxelize`` + ``voxel_mean``, eager formulation, without the padded voxels: one
     ``embedding_bag`` gathers and sums the points of every voxel. Its bags alternate
     between the first ``max_num_points`` sorted points of a run and the rest of the run
     (summed, then dropped); each bag is summed in input order."""
@@ -215,27 +221,29 @@ def _voxel_means_eager(points: Tensor, voxel_size: Sequence[float],
 
 def hard_voxelize_mean(points: Tensor, voxel_size: Sequence[float],
                        point_cloud_range: Sequence[float], max_num_points: int,
-                       max_voxels: int, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
+                       max_voxels: int, order: str = "appearance", *,
+                       exportable: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     """Voxel means (M, C), coords (M, 3) and point counts (M,): ``hard_voxelize`` followed
-    by ``voxel_mean``, fused in eager mode (no padded voxels are built)."""
-    points, eager = _prepare(points, voxel_size, point_cloud_range, order)
+    by ``voxel_mean``, fused in the eager formulation (no padded voxels are built)."""
+    points, eager = _prepare(points, voxel_size, point_cloud_range, order, exportable)
     if eager:
         return _voxel_means_eager(points, voxel_size, point_cloud_range, max_num_points,
                                   max_voxels, order)
     voxels, coors, num_points = hard_voxelize(points, voxel_size, point_cloud_range,
-                                              max_num_points, max_voxels, order)
+                                              max_num_points, max_voxels, order,
+                                              exportable=exportable)
     return voxel_mean(voxels, num_points), coors, num_points
 
 
 def _prepare(points: Tensor, voxel_size: Sequence[float], point_cloud_range: Sequence[float],
-             order: str) -> tuple[Tensor, bool]:
-    """Checked float32 points, and whether the eager fast path applies (not tracing, and
-    linear keys exact in float32)."""
+             order: str, exportable: bool) -> tuple[Tensor, bool]:
+    """Checked float32 points, and whether the eager fast path applies (the eager
+    formulation, and linear keys exact in float32)."""
     if points.dim() != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
     if order not in ("appearance", "grid"):
         raise ValueError(f"order must be 'appearance' or 'grid', got {order!r}")
-    eager = not exporting() and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
+    eager = not exportable and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
     return points.float(), eager
 
 
@@ -265,13 +273,14 @@ def _iota(like: Tensor) -> Tensor:
     return torch.ones_like(like, dtype=torch.long).cumsum(0) - 1
 
 
-def _stable_sort(key: Tensor, key_bound: int) -> tuple[Tensor, Tensor]:
+def _stable_sort(key: Tensor, key_bound: int, exportable: bool) -> tuple[Tensor, Tensor]:
     """Sort non-negative keys < key_bound; ties keep input order. Returns (keys, positions).
 
-    Exported graphs fold the position into the low bits of one int64 so that any sort
-    (ONNX TopK, stable or not) yields this order; eager mode uses a stable sort directly.
+    The export formulation folds the position into the low bits of one int64 so that any
+    sort (ONNX TopK, stable or not) yields this order; the eager one uses a stable sort
+    directly.
     """
-    if not exporting():
+    if not exportable:
         narrow = key.to(torch.int32) if key_bound <= 2**31 else key
         skey, pos = torch.sort(narrow, stable=True)
         return skey.long(), pos
@@ -290,12 +299,15 @@ class Voxelization(nn.Module):
 
     ``max_voxels`` is ``(train, test)`` or one int; the module picks by ``self.training``.
     ``deterministic`` is accepted for config compatibility; the result always is.
+    ``exportable`` picks the formulation (see the module docstring); both give the same
+    voxels.
     """
 
     def __init__(self, voxel_size: Sequence[float], point_cloud_range: Sequence[float],
                  max_num_points: int, max_voxels: int | Sequence[int] = 20000,
-                 deterministic: bool = True):
+                 deterministic: bool = True, exportable: bool = False):
         super().__init__()
+        self.exportable = bool(exportable)
         self.voxel_size = [float(v) for v in voxel_size]
         self.point_cloud_range = [float(v) for v in point_cloud_range]
         self.max_num_points = int(max_num_points)
@@ -305,7 +317,7 @@ class Voxelization(nn.Module):
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         return hard_voxelize(points, self.voxel_size, self.point_cloud_range,
-                             self.max_num_points, self.cap)
+                             self.max_num_points, self.cap, exportable=self.exportable)
 
     @property
     def cap(self) -> int:
@@ -315,8 +327,9 @@ class Voxelization(nn.Module):
     def means(self, points: Tensor, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
         """Voxel means (M, C), coords (M, 3) and counts (M,); see ``hard_voxelize_mean``."""
         return hard_voxelize_mean(points, self.voxel_size, self.point_cloud_range,
-                                  self.max_num_points, self.cap, order)
+                                  self.max_num_points, self.cap, order, exportable=self.exportable)
 
     def extra_repr(self) -> str:
         return (f"voxel_size={self.voxel_size}, point_cloud_range={self.point_cloud_range}, "
-                f"max_num_points={self.max_num_points}, max_voxels={self.max_voxels}")
+                f"max_num_points={self.max_num_points}, max_voxels={self.max_voxels}, "
+                f"exportable={self.exportable}")

@@ -1,9 +1,11 @@
 """MapTR/ADMap decoder: one stack of post-norm layers with iterative reference refinement.
 
-Layer order (official ``CustomDetrTransformerDecoderLayer`` on mmcv's BaseTransformerLayer):
-self-attention over all queries -> LN -> deformable cross-attention into the BEV map -> LN
--> instance interaction attention -> LN -> FFN -> LN. State-dict keys follow mmcv:
-``attentions.{0,1,2}``, ``ffns.0.layers.{0.0,1}``, ``norms.{0..3}``.
+ADMap layer order (official ``CustomDetrTransformerDecoderLayer`` on mmcv's
+BaseTransformerLayer): self-attention over all queries -> LN -> deformable cross-attention
+into the BEV map -> LN -> instance interaction attention -> LN -> FFN -> LN. State-dict keys
+follow mmcv: ``attentions.{0,1,2}``, ``ffns.0.layers.{0.0,1}``, ``norms.{0..3}``.
+The stack can instead hold MapTRv2's ``DecoupledDetrTransformerDecoderLayer``
+(``admap.modeling.transformer.decoupled_layer``): same key names, different modules.
 """
 from __future__ import annotations
 
@@ -17,8 +19,7 @@ from admap.modeling.transformer.deformable_attention import CustomMSDeformableAt
 from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
 
 
-OPERATION_ORDER = ("self_attn", "norm", "cross_attn", "norm", "self_attn", "norm", "ffn", "norm")
-ATTENTION_TYPES = ("MultiheadAttention", "CustomMSDeformableAttention", "CustomInstanceSelfAttention")
+from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
@@ -82,33 +83,53 @@ class DecoderLayer(nn.Module):
         return self.norms[3](self.ffns[0](query))
 
 
-class MapTRDecoder(nn.Module):
-    """A stack of ``DecoderLayer`` returning every layer's states and reference points.
+def decoder_layer_class(layer_type: str) -> type[nn.Module]:
+    """Official layer type name -> our layer class; ValueError if unknown."""
+    # Imported here: decoupled_layer uses this module's FFN.
+    from admap.modeling.transformer.decoupled_layer import DecoupledDetrTransformerDecoderLayer
 
-    After layer ``l`` the reference points become
+    classes = {ADMAP_LAYER: DecoderLayer, DECOUPLED_LAYER: DecoupledDetrTransformerDecoderLayer}
+    if layer_type not in classes:
+        raise ValueError(f"unsupported decoder layer type {layer_type!r} (known: {sorted(classes)})")
+    return classes[layer_type]
+
+
+class MapTRDecoder(nn.Module):
+    """A stack of decoder layers returning every layer's states and reference points.
+
+    ``layer_type`` picks the layer: ``"CustomDetrTransformerDecoderLayer"`` (ADMap,
+    ``DecoderLayer``) or ``"DecoupledDetrTransformerDecoderLayer"`` (MapTRv2); the other
+    kwargs go to the layer. After layer ``l`` the reference points become
     ``sigmoid(reg_branches[l](out) + inverse_sigmoid(ref))``; the next layer gets them detached.
     """
 
-    def __init__(self, num_layers: int = 6, **layer_kwargs):
+    def __init__(self, num_layers: int = 6, layer_type: str = ADMAP_LAYER, **layer_kwargs):
         super().__init__()
         self.num_layers = num_layers
-        self.layers = nn.ModuleList([DecoderLayer(**layer_kwargs) for _ in range(num_layers)])
+        self.layer_type = layer_type
+        layer_cls = decoder_layer_class(layer_type)
+        self.layers = nn.ModuleList([layer_cls(**layer_kwargs) for _ in range(num_layers)])
 
     def forward(self, query: Tensor, query_pos: Tensor, value: Tensor, reference_points: Tensor,
                 spatial_shapes: SpatialShapes, reg_branches: Sequence[nn.Module] | None = None,
-                return_points: bool = False):
+                return_points: bool = False, self_attn_mask: Tensor | None = None):
         """Run the stack.
 
         query/query_pos: (Q, B, C); value: (sum HW, B, C); reference_points: (B, Q, 2) in
         sigmoid space. Returns ``inter_states`` (L, Q, B, C) and ``inter_references``
         (L, B, Q, 2, detached). With ``return_points`` also the same refined points before the
         detach, (L, B, Q, 2): they carry the gradient the head's point predictions need.
+
+        ``self_attn_mask`` (num_vec, num_vec) overrides the decoupled layers' inter-instance
+        mask, which they otherwise build from their one2one / one2many counts. ADMap layers
+        ignore it, as the official ADMap layer does.
         """
+        extra = {"self_attn_mask": self_attn_mask} if self.layer_type == DECOUPLED_LAYER else {}
         states, references, points = [], [], []
         output = query
         for lid, layer in enumerate(self.layers):
             output = layer(output, query_pos, value, reference_points[..., None, :2],
-                           spatial_shapes)
+                           spatial_shapes, **extra)
             if reg_branches is not None:
                 delta = reg_branches[lid](output.permute(1, 0, 2))
                 refined = (delta + inverse_sigmoid(reference_points)).sigmoid()
@@ -122,34 +143,3 @@ class MapTRDecoder(nn.Module):
         if reg_branches is None:
             raise ValueError("return_points needs reg_branches")
         return inter_states, inter_references, torch.stack(points)
-
-
-def decoder_kwargs_from_config(cfg: dict) -> dict:
-    """Official ``MapTRDecoder`` config dict -> ``MapTRDecoder`` kwargs; ValueError if unsupported."""
-    layer = cfg["transformerlayers"]
-    if tuple(layer.get("operation_order") or ()) != OPERATION_ORDER:
-        raise ValueError(f"unsupported operation_order {layer.get('operation_order')}")
-    types = tuple(a.get("type") for a in layer["attn_cfgs"])
-    if types != ATTENTION_TYPES:
-        raise ValueError(f"unsupported attention types {types}")
-    mha, msda, iia = layer["attn_cfgs"]
-    ffn = dict(layer.get("ffn_cfgs") or {})
-    if ffn.get("num_fcs", layer.get("ffn_num_fcs", 2)) != 2:
-        raise ValueError("only 2-fc FFNs are supported")
-    if (ffn.get("act_cfg") or {}).get("type", "ReLU") != "ReLU":
-        raise ValueError(f"unsupported FFN activation {ffn['act_cfg']}")
-    if (layer.get("norm_cfg") or {}).get("type", "LN") != "LN":
-        raise ValueError(f"unsupported norm {layer['norm_cfg']}")
-    embed_dims = mha["embed_dims"]
-    if msda.get("embed_dims", 256) != embed_dims or iia["embed_dims"] != embed_dims:
-        raise ValueError("attention widths differ")
-    if iia["num_heads"] != mha["num_heads"]:
-        raise ValueError("IIA and self-attention head counts differ")
-    return dict(num_layers=cfg["num_layers"], embed_dims=embed_dims, num_heads=mha["num_heads"],
-                feedforward_channels=ffn.get("feedforward_channels",
-                                             layer.get("feedforward_channels")),
-                num_vec=iia.get("num_instance", 50), num_pts=iia.get("num_pts", 20),
-                num_levels=msda.get("num_levels", 4), num_points=msda.get("num_points", 4),
-                msda_heads=msda.get("num_heads", 8), dropout=mha.get("dropout", 0.0),
-                msda_dropout=msda.get("dropout", 0.1), iia_dropout=iia.get("dropout", 0.0),
-                ffn_drop=ffn.get("ffn_drop", layer.get("ffn_dropout", 0.0)))

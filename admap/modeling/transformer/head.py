@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from admap.modeling.transformer.coder import MapTRNMSFreeCoder, pts_to_cxcywh
-from admap.modeling.transformer.decoder import MapTRDecoder, decoder_kwargs_from_config
+from admap.modeling.transformer.decoder import MapTRDecoder
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention
 from admap.modeling.transformer.neck import FastPN
 
@@ -144,50 +144,6 @@ class MapTRHead(nn.Module):
         nn.init.zeros_(reference.bias)
         for branch in self.cls_branches:
             nn.init.constant_(branch[-1].bias, -math.log((1 - 0.01) / 0.01))
-
-    @classmethod
-    def from_config(cls, cfg: dict, encoder: nn.Module | None = None,
-                    fuser: nn.Module | None = None) -> "MapTRHead":
-        """Build from an official ``pts_bbox_head`` config dict; ValueError if unsupported."""
-        unsupported = {
-            "num_vec_one2many": cfg.get("num_vec_one2many", 0) != 0,
-            "with_box_refine": not cfg.get("with_box_refine", False),
-            "as_two_stage": cfg.get("as_two_stage", False),
-            "query_embed_type": cfg.get("query_embed_type", "all_pts") != "instance_pts",
-            "code_size": cfg.get("code_size", 10) != 2,
-            "num_reg_fcs": cfg.get("num_reg_fcs", 2) != 2,
-            "aux_seg": (cfg.get("aux_seg") or {}).get("use_aux_seg", False),
-            "z_cfg": (cfg.get("z_cfg") or {}).get("gt_z_flag", False),
-            "transform_method": cfg.get("transform_method", "minmax") != "minmax",
-            "score_threshold": cfg["bbox_coder"].get("score_threshold") is not None,
-        }
-        bad = [k for k, v in unsupported.items() if v]
-        if bad:
-            raise ValueError(f"unsupported MapTRHead settings: {bad}")
-        tcfg = cfg["transformer"]
-        dec = decoder_kwargs_from_config(tcfg["decoder"])
-        num_vec = cfg.get("num_vec_one2one", 50)
-        num_pts = cfg.get("num_pts_per_vec", 2)
-        if (dec["num_vec"], dec["num_pts"]) != (num_vec, num_pts):
-            raise ValueError(f"IIA built for {dec['num_vec']}x{dec['num_pts']} queries, "
-                             f"head has {num_vec}x{num_pts}")
-        if dec["num_levels"] != 1:
-            raise ValueError("the decoder attends to a single BEV level")
-        use_neck = cfg.get("use_fast_perception_neck", False)
-        if use_neck != tcfg.get("use_fast_perception_neck", True):
-            raise ValueError("head and transformer disagree on use_fast_perception_neck")
-        coder = cfg["bbox_coder"]
-        return cls(embed_dims=dec["embed_dims"], num_heads=dec["num_heads"],
-                   ffn_dims=dec["feedforward_channels"], num_layers=dec["num_layers"],
-                   num_decoders=tcfg.get("num_decoders", 3), num_vec=num_vec, num_pts=num_pts,
-                   num_classes=cfg["num_classes"], bev_h=cfg.get("bev_h", 30),
-                   bev_w=cfg.get("bev_w", 30),
-                   neck=FastPN.kwargs_from_config(cfg["neck"]) if use_neck else None,
-                   msda_points=dec["num_points"], msda_heads=dec["msda_heads"],
-                   dropout=dec["dropout"], ffn_dropout=dec["ffn_drop"],
-                   msda_dropout=dec["msda_dropout"], iia_dropout=dec["iia_dropout"],
-                   pc_range=coder["pc_range"], post_center_range=coder.get("post_center_range"),
-                   max_num=coder.get("max_num", 100), encoder=encoder, fuser=fuser)
 
     @property
     def num_stacks(self) -> int:

@@ -64,23 +64,6 @@ class FastPN(nn.Module):
             nn.Conv2d(len(layer_nums) * in_channels, in_channels, 3, padding=1),
             nn.BatchNorm2d(in_channels), nn.ReLU())
 
-    @staticmethod
-    def kwargs_from_config(cfg: dict) -> dict:
-        """Official ``FastPN`` config dict -> constructor kwargs; ValueError if unsupported."""
-        norm = cfg.get("norm_cfg") or {"type": "BN", "eps": 1e-3, "momentum": 0.01}
-        if norm.get("type", "BN") not in ("BN", "BN2d"):
-            raise ValueError(f"unsupported FastPN norm {norm}")
-        if (cfg.get("conv_cfg") or {"bias": False}).get("bias", True) or \
-                (cfg.get("upsample_cfg") or {"bias": False}).get("bias", True):
-            raise ValueError("FastPN with biased convs/deconvs is not supported")
-        return dict(in_channels=cfg.get("in_channels", 128),
-                    out_channels=list(cfg.get("out_channels", [256, 256, 256])),
-                    layer_nums=list(cfg.get("layer_nums", [3, 5, 5])),
-                    layer_strides=list(cfg.get("layer_strides", [2, 2, 2])),
-                    norm_eps=norm.get("eps", 1e-5), norm_momentum=norm.get("momentum", 0.1),
-                    use_conv_for_no_stride=cfg.get("use_conv_for_no_stride", False),
-                    test_mode=cfg.get("test_mode", False))
-
     @property
     def num_outputs(self) -> int:
         """How many maps ``forward`` returns."""
@@ -103,5 +86,3 @@ class FastPN(nn.Module):
         """Only the compressed map, the one official inference decodes."""
         return self(x, compressed_only=True)[0]
 
-
-MPN = FastPN

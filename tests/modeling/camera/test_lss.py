@@ -1,4 +1,5 @@
-"""DepthNet / LSSTransform behaviour, exact BEV sum-pooling and ONNX parity."""
+"""DepthNet / LSSTransform behaviour, exact BEV sum-pooling in both formulations (eager
+``index_put``, export ``scatter_add``) and ONNX parity."""
 import math
 
 import numpy as np
@@ -24,7 +25,8 @@ def _pool_ref(feats, geom, pc_range, voxel_size):
     return out
 
 
-def test_bev_pool_sums_duplicates_and_drops_outside():
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_bev_pool_sums_duplicates_and_drops_outside(exportable):
     gen = torch.Generator().manual_seed(0)
     pc_range, voxel = [-2.0, -3.0, -1.0, 2.0, 3.0, 1.0], [0.5, 0.5, 1.0]
     dx, bx, nx = grid_params(pc_range, voxel)
@@ -33,7 +35,7 @@ def test_bev_pool_sums_duplicates_and_drops_outside():
     geom[0, :50] = torch.tensor([0.1, 0.2, 0.3])          # 50 points in one cell
     geom[1, :5] = torch.tensor([-2.2, 0.0, 0.0])          # in (-1, 0) cells: kept at cell 0
     feats = torch.randn(2, 600, 5, generator=gen)
-    got = bev_pool_sum(feats, geom, dx, bx, grid)
+    got = bev_pool_sum(feats, geom, dx, bx, grid, exportable=exportable)
     ref = _pool_ref(feats, geom, pc_range, voxel)
     cells, kept = voxel_cells(geom, dx, bx, grid)
     assert 0.2 < kept.float().mean() < 0.9
@@ -44,10 +46,10 @@ def test_bev_pool_sums_duplicates_and_drops_outside():
     assert kept[1, :5].all() and (cells[1, :5, 0] == 0).all()
 
 
-def _small_lss(seed=0, downsample=2, voxel_z=4.0):
+def _small_lss(seed=0, downsample=2, voxel_z=4.0, exportable=False):
     torch.manual_seed(seed)
     m = LSSTransform(8, 8, 16, [-6.0, -6.0, -2.0, 6.0, 6.0, 2.0], [1.0, 1.0, voxel_z], [1.0, 9.0, 1.0],
-                     downsample=downsample)
+                     downsample=downsample, exportable=exportable)
     for mod in m.modules():
         if isinstance(mod, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
             mod.running_mean.uniform_(-0.2, 0.2)
@@ -91,9 +93,11 @@ def test_lss_output_shapes_and_depth_normalised():
         m(x, *_calib(2, 3), (32, 96))
 
 
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
 @pytest.mark.parametrize("downsample,voxel_z", [(2, 4.0), (1, 2.0)])
-def test_lss_pooling_equals_reference_and_batches_are_independent(downsample, voxel_z):
-    m = _small_lss(1, downsample, voxel_z)
+def test_lss_pooling_equals_reference_and_batches_are_independent(downsample, voxel_z, exportable):
+    m = _small_lss(1, downsample, voxel_z, exportable)
+    assert m.exportable == exportable
     nz = m.grid[2]
     x = torch.randn(2, 2, 8, 4, 6)
     calib = _calib(2, 2)
@@ -108,6 +112,28 @@ def test_lss_pooling_equals_reference_and_batches_are_independent(downsample, vo
     assert out["bev_pooled"].shape == (2, nz * 8, 12, 12)
     assert (out["bev_pooled"].double() - ref).abs().max() < 1e-5
     assert torch.allclose(single["bev"][0], out["bev"][1], atol=1e-5)
+
+
+def test_lss_formulations_agree():
+    """``LSSTransform`` built with ``exportable`` True and False (same seed, same weights)
+    gives the same outputs, every one of them; only the BEV sum's order differs."""
+    eager, export = _small_lss(3), _small_lss(3, exportable=True)
+    assert not eager.exportable and export.exportable
+    sd = eager.state_dict()
+    assert all(torch.equal(sd[k], v) for k, v in export.state_dict().items())
+    x, calib = torch.randn(2, 3, 8, 4, 6), _calib(2, 3)
+    with torch.no_grad():
+        a, b = eager(x, *calib, (64, 96)), export(x, *calib, (64, 96))
+    assert a.keys() == b.keys() and float(a["bev_pooled"].abs().max()) > 0.1
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5)
+
+
+def test_lss_keeps_only_what_it_reads():
+    """Config-only arguments are accepted (the official config passes them) but not kept."""
+    m = LSSTransform(8, 8, 16, [-6.0, -6.0, -2.0, 6.0, 6.0, 2.0], [1.0, 1.0, 4.0], [1.0, 9.0, 1.0],
+                     loss_depth_weight=3.0, grid_config=dict(depth=[1.0, 9.0, 1.0]))
+    assert not {"loss_depth_weight", "grid_config", "depthnet_cfg", "in_channels"} & set(vars(m))
 
 
 def test_depthnet_eval_deterministic_train_differs():
@@ -135,11 +161,12 @@ def test_depthnet_variants_keys():
 
 
 def test_lss_onnx_export_parity(tmp_path):
-    """Dynamo export runs on onnxruntime and equals PyTorch, incl. shared and dropped cells."""
+    """Dynamo export of the export formulation runs on onnxruntime and equals eager PyTorch
+    (the eager formulation, same weights), incl. shared and dropped cells."""
     import onnx
     import onnxruntime as ort
 
-    m = _small_lss(2)
+    m = _small_lss(2, exportable=True)
     hw = (64, 96)
 
     class Wrapped(torch.nn.Module):
@@ -154,7 +181,7 @@ def test_lss_onnx_export_parity(tmp_path):
     wrapped = Wrapped(m).eval()
     args = (torch.randn(2, 2, 8, 4, 6), *_calib(2, 2))
     with torch.no_grad():
-        ref = wrapped(*args)
+        ref = Wrapped(_small_lss(2)).eval()(*args)
     cells, kept = voxel_cells(ref[3].reshape(2, -1, 3), m.dx, m.bx, m.grid)
     n_cells = sum(torch.unique(cells[i][kept[i]], dim=0).shape[0] for i in range(2))
     assert 0.2 < kept.float().mean() < 0.9, "test needs both kept and dropped points"

@@ -1,4 +1,5 @@
-"""Sparse convs against dense F.conv3d with spconv's active-site rules."""
+"""Sparse convs against dense F.conv3d with spconv's active-site rules, and the eager and
+export formulations against each other (both run eagerly)."""
 import itertools
 
 import pytest
@@ -6,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 import admap.modeling.lidar.sparse_conv as sc
+from admap.modeling import kernels
 from admap.modeling.lidar.sparse_conv import SparseConv3d, SparseTensor, SubMConv3d, conv_output_shape
 
 SHAPE = (9, 11, 13)
@@ -55,11 +57,22 @@ CASES = [
 ]
 
 
+def pair(cls, kw, cin=3, cout=4, **extra):
+    """The same conv (same weights) in the eager and in the export formulation."""
+    eager = cls(cin, cout, **kw, **extra)
+    export = cls(cin, cout, **kw, **extra, exportable=True)
+    export.load_state_dict(eager.state_dict())
+    assert not eager.exportable and export.exportable
+    return eager, export
+
+
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
 @pytest.mark.parametrize("cls,kw", CASES)
-def test_conv_matches_dense(cls, kw):
+def test_conv_matches_dense(cls, kw, exportable):
+    """With autograd on: the training path (eager formulation) or the span groups."""
     torch.manual_seed(0)
     coords, feats = random_sites(1)
-    conv = cls(3, 4, **kw)
+    conv = cls(3, 4, **kw, exportable=exportable)
     out = conv(SparseTensor(feats, coords, SHAPE, 2))
     ref, active = dense_reference(conv, coords, feats, SHAPE, 2)
     assert out.spatial_shape == tuple(ref.shape[2:])
@@ -108,29 +121,41 @@ def test_tap_order_is_row_major_over_k0_k1_k2():
             assert hit.numel() == 0
 
 
-def test_empty_input():
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_empty_input(exportable):
     x = SparseTensor(torch.zeros(0, 3), torch.zeros(0, 4, dtype=torch.long), SHAPE, 1)
-    for conv in (SubMConv3d(3, 5, 3, padding=1), SparseConv3d(3, 5, 3, stride=2, padding=1)):
-        out = conv(x)
-        assert out.features.shape == (0, 5)
-        assert out.dense().abs().sum() == 0
+    for conv in (SubMConv3d(3, 5, 3, padding=1, exportable=exportable),
+                 SparseConv3d(3, 5, 3, stride=2, padding=1, exportable=exportable)):
+        for grad in (True, False):
+            with torch.set_grad_enabled(grad):
+                out = conv(x)
+            assert out.features.shape == (0, 5)
+            assert out.dense().abs().sum() == 0
 
 
 def test_chunked_gather_equals_single_block(monkeypatch):
+    """``gather_matmul``: the eager formulation's row chunks equal the export formulation's
+    single block, in the function and through a training-mode conv."""
     coords, feats = random_sites(2, n=400)
     conv = SubMConv3d(3, 6, 3, padding=1)
     x = SparseTensor(feats, coords, SHAPE, 2)
     one = conv(x).features
-    monkeypatch.setattr(sc, "GATHER_BLOCK_ELEMENTS", 27 * 3 * 5)
+    rules = sc.tap_rules(coords, x, *conv.geometry())
+    w = sc.plane_major_weight(conv.weight.detach())
+    single = sc.gather_matmul(feats, rules, w, exportable=True)
+    monkeypatch.setattr(kernels, "GATHER_BLOCK_ELEMENTS", 27 * 3 * 5)
+    assert kernels.block_rows(27 * 3) < len(coords)
     chunked = conv(SparseTensor(feats, coords, SHAPE, 2)).features
-    assert len(coords) > 128
     torch.testing.assert_close(chunked, one, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(sc.gather_matmul(feats, rules, w), single, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(single, one.detach(), rtol=1e-6, atol=1e-6)
 
 
-def test_gradients_match_dense():
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_gradients_match_dense(exportable):
     coords, feats = random_sites(3)
     feats.requires_grad_(True)
-    conv = SparseConv3d(3, 4, 3, stride=2, padding=(1, 1, 0))
+    conv = SparseConv3d(3, 4, 3, stride=2, padding=(1, 1, 0), exportable=exportable)
     out = conv(SparseTensor(feats, coords, SHAPE, 2)).dense()
     (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
     g_w, g_f = conv.weight.grad.clone(), feats.grad.clone()
@@ -163,12 +188,12 @@ def planned_paths(request, monkeypatch):
     either GEMM backend forced."""
     monkeypatch.setattr(sc, "PLAN_MIN_ROWS", 1)
     if request.param == "onednn":
-        if sc.ONEDNN_LINEAR is None:
+        if kernels.ONEDNN_LINEAR is None:
             pytest.fail("this PyTorch build has no oneDNN linear; the onednn path is untested")
-        monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1)
-        monkeypatch.setattr(sc, "ONEDNN_MIN_ROWS", 0)
+        monkeypatch.setattr(kernels, "ONEDNN_MIN_CHANNELS", 1)
+        monkeypatch.setattr(kernels, "ONEDNN_MIN_ROWS", 0)
     else:
-        monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1 << 30)
+        monkeypatch.setattr(kernels, "ONEDNN_MIN_CHANNELS", 1 << 30)
     return request.param
 
 
@@ -184,7 +209,7 @@ def test_planned_inference_matches_dense(cls, kw, planned_paths):
         ref, _ = dense_reference(conv, coords, feats, SHAPE, 2)
     torch.testing.assert_close(out.dense(), ref, rtol=1e-5, atol=1e-5)
     if conv.subm and conv.kernel_size[2] == 3:
-        plan = x.cache[("plan",) + conv._geometry()]
+        plan = x.cache[("plan",) + conv.geometry()]
         assert len(plan.groups) > 1 and plan.inverse is not None
 
 
@@ -225,10 +250,10 @@ def test_planned_epilogue_and_chaining(planned_paths):
 
 def test_packed_weights_follow_weight_updates(monkeypatch):
     """oneDNN weights packed in an earlier call are not reused after the weight changes."""
-    if sc.ONEDNN_LINEAR is None:
+    if kernels.ONEDNN_LINEAR is None:
         pytest.fail("this PyTorch build has no oneDNN linear")
-    monkeypatch.setattr(sc, "ONEDNN_MIN_CHANNELS", 1)
-    monkeypatch.setattr(sc, "ONEDNN_MIN_ROWS", 0)
+    monkeypatch.setattr(kernels, "ONEDNN_MIN_CHANNELS", 1)
+    monkeypatch.setattr(kernels, "ONEDNN_MIN_ROWS", 0)
     coords, feats = random_sites(5, n=300)
     conv = SubMConv3d(3, 4, 3, padding=1)
     with torch.no_grad():
@@ -240,12 +265,12 @@ def test_packed_weights_follow_weight_updates(monkeypatch):
 
 @pytest.mark.parametrize("cls,kw", CASES)
 def test_export_span_groups_match_gather(cls, kw):
-    """The traced-graph grouping (every plane span a group, NonZero rows, inverse gather)
-    equals the single padded block, with bias, residual and ReLU."""
+    """The export formulation's grouping (every plane span a group, NonZero rows, inverse
+    gather) equals the single padded block, with bias, residual and ReLU."""
     coords, feats = random_sites(2, n=300)
     conv = cls(3, 4, **kw)
     x = SparseTensor(feats, coords, SHAPE, 2)
-    geom = conv._geometry()
+    geom = conv.geometry()
     out = coords if conv.subm else sc.strided_output_coords(x, *geom)[0]
     rules = sc.tap_rules(out, x, *geom)
     w = sc.plane_major_weight(conv.weight.detach())
@@ -260,23 +285,6 @@ def test_export_span_groups_match_gather(cls, kw):
     plain = sc.grouped_matmul(feats, groups, inverse, w, bias, relu=True)
     torch.testing.assert_close(plain, torch.relu(sc.gather_matmul(feats, rules, w) + bias),
                                rtol=1e-5, atol=1e-5)
-
-
-def test_gather_workspace_is_per_thread_and_grows():
-    """The reused gather buffer belongs to one thread (concurrent requests never share it)
-    and grows when a wider block needs more room."""
-    import threading
-
-    like = torch.zeros(1)
-    small = sc._workspace(like, 10)
-    assert sc._workspace(like, 10).data_ptr() == small.data_ptr()
-    big = sc._workspace(like, 10_000)
-    assert big.numel() == 10_000 and sc._workspace(like, 10).data_ptr() == big.data_ptr()
-    other = []
-    t = threading.Thread(target=lambda: other.append(sc._workspace(like, 10).data_ptr()))
-    t.start()
-    t.join()
-    assert other[0] != big.data_ptr()
 
 
 def test_planned_convs_in_concurrent_threads_match_sequential():
@@ -311,16 +319,38 @@ def test_planned_convs_in_concurrent_threads_match_sequential():
 
 
 @pytest.mark.parametrize("cls,kw", [c for c in CASES if c[0] is SparseConv3d])
-def test_traced_output_sites_equal_eager(cls, kw, monkeypatch):
-    """The max-pool formulation of strided output sites that traced graphs use lists the
-    same sites, in the same order, as the eager OR of strided slices."""
+def test_export_output_sites_equal_eager(cls, kw):
+    """The max-pool formulation of strided output sites (export) lists the same sites, in
+    the same order, as the eager OR of strided slices."""
     conv = cls(3, 4, **kw)
     for seed in (8, 9):
         coords, feats = random_sites(seed, n=300)
-        geom = conv._geometry()
+        geom = conv.geometry()
         eager, shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom)
-        monkeypatch.setattr(sc, "exporting", lambda: True)
-        traced, traced_shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom)
-        monkeypatch.setattr(sc, "exporting", lambda: False)
-        assert traced_shape == shape and len(eager) > 0
-        assert torch.equal(traced, eager)
+        export, export_shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom,
+                                                        exportable=True)
+        assert export_shape == shape and len(eager) > 0
+        assert torch.equal(export, eager)
+
+
+@pytest.mark.parametrize("cls,kw", CASES)
+def test_export_formulation_equals_eager(cls, kw, planned_paths):
+    """Inference (no grad) of one conv built in both formulations, same weights: the planned
+    eager path (several plan groups, either GEMM backend) and the export path (max-pool
+    sites, span groups) give the same sites in the same order and the same features, plain
+    and with folded affine, residual and ReLU; chained through a second conv too."""
+    eager, export = pair(cls, kw, 3, 4, bias=True)
+    coords, feats = random_sites(10, n=400)
+    scale, shift = torch.rand(4) + 0.5, torch.randn(4)
+    with torch.no_grad():
+        a = eager(SparseTensor(feats, coords, SHAPE, 2))
+        b = export(SparseTensor(feats, coords, SHAPE, 2))
+        assert torch.equal(a.coords, b.coords) and a.spatial_shape == b.spatial_shape
+        torch.testing.assert_close(a.features, b.features, rtol=1e-5, atol=1e-5)
+        residual = torch.randn(len(a.coords), 4)
+        a2 = eager(SparseTensor(feats, coords, SHAPE, 2), scale, shift, residual=residual, relu=True)
+        b2 = export(SparseTensor(feats, coords, SHAPE, 2), scale, shift, residual=residual, relu=True)
+        torch.testing.assert_close(a2.features, b2.features, rtol=1e-5, atol=1e-5)
+        assert (a2.features > 0).any() and (a2.features == 0).any()
+        nxt_eager, nxt_export = pair(SubMConv3d, dict(kernel_size=3, padding=1), 4, 5)
+        torch.testing.assert_close(nxt_eager(a2).features, nxt_export(b2).features, rtol=1e-5, atol=1e-5)

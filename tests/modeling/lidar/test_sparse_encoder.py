@@ -194,3 +194,58 @@ def test_eval_bn_folding_equals_separate_bn(monkeypatch, block_type):
     torch.testing.assert_close(fused, plain, rtol=1e-5, atol=1e-5)
     enc.train()
     assert all(m.folded() is None for m in enc.modules() if isinstance(m, SparseBatchNorm))
+
+
+def _all_flags(module):
+    return {type(m).__name__: m.exportable for m in module.modules() if hasattr(m, "exportable")}
+
+
+@pytest.mark.parametrize("block_type", ["basicblock", "conv_module"])
+def test_encoder_formulations_agree(block_type):
+    """The encoder built with ``exportable`` True and False (same weights): every sparse conv
+    takes the flag; both give the same BEV on sites in a shuffled order (the eager one sorts
+    them first, the export one takes them as given) and in grid order."""
+    cfg = dict(TINY, block_type=block_type)
+    if block_type == "conv_module":
+        cfg.update(encoder_channels=[[3], [4, 4, 4], [5, 5, 5], [6, 6, 6]],
+                   encoder_paddings=[[1], [1, 1, 1], [1, 1, 1], [[0, 1, 1], 1, 1]])
+    eager = SparseEncoder(**cfg).eval()
+    randomize(eager)
+    export = SparseEncoder(**cfg, exportable=True).eval()
+    export.load_state_dict(eager.state_dict())
+    convs = [m for m in export.modules() if isinstance(m, (SubMConv3d, SparseConv3d))]
+    assert len(convs) > 5 and all(m.exportable for m in convs) and export.exportable
+    assert not any(m.exportable for m in eager.modules() if hasattr(m, "exportable"))
+    g = torch.Generator().manual_seed(4)
+    coords = torch.unique(torch.stack([torch.randint(0, 2, (900,), generator=g)]
+                                      + [torch.randint(0, s, (900,), generator=g) for s in cfg["sparse_shape"]], 1), dim=0)
+    feats = torch.randn(len(coords), 5, generator=g)
+    shuffle = torch.randperm(len(coords), generator=g)
+    with torch.no_grad():
+        for c, f in ((coords, feats), (coords[shuffle], feats[shuffle])):
+            a, b = eager(f, c, 2), export(f, c, 2)
+            assert a.abs().max() > 0.1
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_branch_formulations_agree():
+    """``LidarBranch(exportable=...)`` reaches the voxelizer and every sparse layer; both
+    formulations give the same voxel features and BEV."""
+    backbone = dict(TINY, sparse_shape=[200, 400, 41])
+    eager = LidarBranch(VOXELIZE, backbone).eval()
+    randomize(eager)
+    export = LidarBranch(VOXELIZE, backbone, exportable=True).eval()
+    export.load_state_dict(eager.state_dict())
+    assert set(_all_flags(export).values()) == {True} and set(_all_flags(eager).values()) == {False}
+    assert {"Voxelization", "SparseEncoder", "SubMConv3d", "SparseConv3d"} == set(_all_flags(export))
+    g = torch.Generator().manual_seed(5)
+    pts = torch.rand(3000, 5, generator=g) * torch.tensor([34.0, 64.0, 9.0, 1, 1]) \
+        - torch.tensor([17.0, 32.0, 5.5, 0, 0])
+    with torch.no_grad():
+        fa, ca, na = eager.voxel_features(pts)
+        fb, cb, nb = export.voxel_features(pts)
+        assert torch.equal(ca, cb) and torch.equal(na, nb)
+        torch.testing.assert_close(fa, fb, rtol=1e-6, atol=1e-6)
+        a, b = eager(pts), export(pts)
+    assert a.abs().max() > 0.1
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

@@ -1,4 +1,5 @@
-"""Hard voxelization against a plain loop over points that follows the official kernel."""
+"""Hard voxelization against a plain loop over points that follows the official kernel, in
+both formulations (eager and export, both run eagerly)."""
 import numpy as np
 import pytest
 import torch
@@ -53,9 +54,11 @@ def clustered_cloud(seed: int, n_cluster: int = 1500, n_spread: int = 800, n_out
     return pts[rng.permutation(len(pts))]
 
 
-def check_equal(points: np.ndarray, max_points=10, max_voxels=120000, voxel=VOXEL, rng_=RANGE):
+def check_equal(points: np.ndarray, max_points=10, max_voxels=120000, voxel=VOXEL, rng_=RANGE,
+                exportable=False):
     ref = loop_voxelize(points, voxel, rng_, max_points, max_voxels)
-    got = hard_voxelize(torch.from_numpy(points), voxel, rng_, max_points, max_voxels)
+    got = hard_voxelize(torch.from_numpy(points), voxel, rng_, max_points, max_voxels,
+                        exportable=exportable)
     for r, g in zip(ref, got):
         assert g.shape == r.shape
         np.testing.assert_array_equal(g.numpy(), r)
@@ -90,27 +93,23 @@ def test_point_cap_keeps_first_points_in_input_order():
     assert coors[0].tolist() == [100, 200, 25]
 
 
-@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
-def test_cell_boundaries_and_range_edges(monkeypatch, traced):
-    if traced:
-        monkeypatch.setattr("admap.modeling.lidar.voxelize.exporting", lambda: True)
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_cell_boundaries_and_range_edges(exportable):
     pts = np.array([[-15.0, -30.0, -5.0, 1, 0],
                     [15.0, 0.0, 0.0, 1, 0],
                     [14.9999, 29.9999, 2.9999, 1, 0],
                     [0.15, 0.3, 0.2, 1, 0],
                     [-15.0001, 0.0, 0.0, 1, 0],
                     [0.45, 0.45, 0.6, 1, 0]], np.float32)
-    voxels, coors, num = check_equal(pts)
+    voxels, coors, num = check_equal(pts, exportable=exportable)
     assert coors[0].tolist() == [0, 0, 0]
     # float32: (15 - -15) / 0.15 = 199.99998, so x = 15.0 still lands in the last cell
     assert coors[1].tolist() == [199, 199, 25]
     assert len(coors) == 5
 
 
-@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
-def test_non_finite_points_are_dropped(monkeypatch, traced):
-    if traced:
-        monkeypatch.setattr("admap.modeling.lidar.voxelize.exporting", lambda: True)
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_non_finite_points_are_dropped(exportable):
     pts = clustered_cloud(4, 300, 200, 50)
     bad = pts[:6].copy()
     bad[0, 0] = np.nan
@@ -120,18 +119,20 @@ def test_non_finite_points_are_dropped(monkeypatch, traced):
     bad[4, 4] = np.inf
     bad[5, 0] = 1e30
     mixed = np.concatenate([bad[:3], pts, bad[3:]])
-    got = hard_voxelize(torch.from_numpy(mixed), VOXEL, RANGE, 10, 120000)
-    ref = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, 10, 120000)
+    got = hard_voxelize(torch.from_numpy(mixed), VOXEL, RANGE, 10, 120000, exportable=exportable)
+    ref = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, 10, 120000, exportable=exportable)
     for g, r in zip(got, ref):
         torch.testing.assert_close(g, r, rtol=0, atol=0)
     assert torch.isfinite(voxel_mean(got[0], got[2])).all()
 
 
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
 @pytest.mark.parametrize("points", [np.zeros((0, 5), np.float32),
                                     np.array([[100.0, 0, 0, 1, 0], [0, -31.0, 0, 1, 0],
                                               [0, 0, 3.0, 1, 0], [np.nan] * 5], np.float32)])
-def test_empty_or_all_out_of_range(points):
-    voxels, coors, num = hard_voxelize(torch.from_numpy(points), VOXEL, RANGE, 10, 120000)
+def test_empty_or_all_out_of_range(points, exportable):
+    voxels, coors, num = hard_voxelize(torch.from_numpy(points), VOXEL, RANGE, 10, 120000,
+                                       exportable=exportable)
     assert voxels.shape == (0, 10, 5) and coors.shape == (0, 3) and num.shape == (0,)
     assert coors.dtype == torch.int64 and num.dtype == torch.int64
 
@@ -174,22 +175,21 @@ def test_fused_means_empty_cloud():
     assert means.shape == (0, 5) and coors.shape == (0, 3) and counts.shape == (0,)
 
 
-@pytest.mark.parametrize("traced", [False, True], ids=["eager", "traced"])
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
 @pytest.mark.parametrize("seed,max_points,max_voxels", [(10, 10, 120000), (11, 3, 60), (12, 1, 7)])
-def test_grid_order_lists_the_same_voxels_sorted(monkeypatch, traced, seed, max_points, max_voxels):
+def test_grid_order_lists_the_same_voxels_sorted(exportable, seed, max_points, max_voxels):
     """``order="grid"``: the voxels the official rules keep (voxel cap by first appearance
-    included), sorted by (x, y, z), from the eager path and from the path traced graphs take."""
-    if traced:
-        monkeypatch.setattr("admap.modeling.lidar.voxelize.exporting", lambda: True)
+    included), sorted by (x, y, z), from the eager and from the export formulation."""
     pts = clustered_cloud(seed)
     pts[::101, 4] = np.nan
     voxels, coors, counts = loop_voxelize(pts, VOXEL, RANGE, max_points, max_voxels)
     order = np.lexsort((coors[:, 2], coors[:, 1], coors[:, 0]))
-    got = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, max_points, max_voxels, order="grid")
+    got = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, max_points, max_voxels, order="grid",
+                        exportable=exportable)
     for g, r in zip(got, (voxels[order], coors[order], counts[order])):
         np.testing.assert_array_equal(g.numpy(), r)
     means, got_coors, got_counts = hard_voxelize_mean(torch.from_numpy(pts), VOXEL, RANGE, max_points,
-                                                      max_voxels, order="grid")
+                                                      max_voxels, order="grid", exportable=exportable)
     np.testing.assert_array_equal(got_coors.numpy(), coors[order])
     np.testing.assert_array_equal(got_counts.numpy(), counts[order])
     ref = (voxels.sum(1) / np.maximum(counts, 1)[:, None])[order]
@@ -199,12 +199,43 @@ def test_grid_order_lists_the_same_voxels_sorted(monkeypatch, traced, seed, max_
     assert (occupied > max_voxels) == (max_voxels < 120000), "the small caps must bind"
 
 
-def test_traced_path_matches_loop_reference(monkeypatch):
-    """The path traced graphs take, run eagerly, in the official first-appearance order."""
-    monkeypatch.setattr("admap.modeling.lidar.voxelize.exporting", lambda: True)
+def test_export_formulation_matches_loop_reference():
+    """The export formulation, run eagerly, in the official first-appearance order."""
     pts = clustered_cloud(13)
     for max_voxels in (120000, 40):
-        check_equal(pts, max_points=5, max_voxels=max_voxels)
+        check_equal(pts, max_points=5, max_voxels=max_voxels, exportable=True)
+
+
+@pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
+def test_fine_grid_beyond_float32_keys(exportable):
+    """A grid of more than 2**24 cells (float32 keys inexact): the eager formulation takes
+    the sort-based path with a native stable sort, the export one its packed sort."""
+    voxel = [0.05, 0.05, 0.05]
+    assert np.prod(grid_size(RANGE, voxel)) > 2**24
+    pts = clustered_cloud(15, 800, 300, 100)
+    check_equal(pts, max_points=3, voxel=voxel, exportable=exportable)
+    check_equal(pts, max_points=3, max_voxels=50, voxel=voxel, exportable=exportable)
+
+
+@pytest.mark.parametrize("order", ["appearance", "grid"])
+def test_module_formulations_agree(order):
+    """``Voxelization`` built with ``exportable`` True and False: the same padded voxels,
+    coordinates and counts (exactly) and the same means, in train and eval mode."""
+    pts = clustered_cloud(14)
+    pts[::89, 4] = np.nan
+    pts = torch.from_numpy(pts)
+    eager = Voxelization(VOXEL, RANGE, max_num_points=4, max_voxels=[500, 200])
+    export = Voxelization(VOXEL, RANGE, max_num_points=4, max_voxels=[500, 200], exportable=True)
+    assert not eager.exportable and export.exportable
+    for mode in (True, False):
+        eager.train(mode), export.train(mode)
+        if order == "appearance":
+            for a, b in zip(eager(pts), export(pts)):
+                assert torch.equal(a, b)
+        a, b = eager.means(pts, order=order), export.means(pts, order=order)
+        assert len(a[1]) == (500 if mode else 200)
+        assert torch.equal(a[1], b[1]) and torch.equal(a[2], b[2])
+        torch.testing.assert_close(a[0], b[0], rtol=1e-6, atol=1e-6)
 
 
 def test_rejects_unknown_order():

@@ -1,0 +1,1 @@
+"""Benchmark harnesses (the scripts in benchmarks/ are their command lines)."""

@@ -1,0 +1,347 @@
+"""Batch-size-1 FPS harness: backends side by side, interleaved, in one process.
+
+    python benchmarks/fps.py [--model DIR | --config NAME] [--backends torch,ts,ort,official]
+                             [--warmup W] [--iters N] [--threads T] [--json OUT] [--plot OUT.png] [--quick]
+
+Method (printed with the results):
+- one fixed realistic frame (a synthetic scene: six 1600x900 images, a 10-sweep lidar cloud);
+- W untimed warm-up runs, then N timed runs per backend, backends interleaved round-robin so
+  that machine drift hits all of them alike; the same thread count for every backend;
+- "model" latency = the model call alone (voxelization and decoding are inside the graph);
+  "end-to-end" = preprocessing of the raw frame + model + conversion to map elements;
+  nothing is skipped or double counted: exactly N samples per backend;
+- peak RSS per backend is measured in a fresh process that loads only that backend and runs
+  the frame twice (the shared process holds every backend at once);
+- the stage breakdown times the PyTorch eager deploy model with module hooks and counts each
+  stage's FLOPs with torch's FLOP counter; the machine's fp32 GEMM rate is measured with a
+  large matmul in the same run, and floor = total GFLOP / GEMM rate.
+Backends: torch (eager, stripped deploy model), ts (exported TorchScript), ort (ONNX Runtime
+CPU, all graph optimisations, no busy-waiting between runs, which would take the cores from the
+backend timed next), official (full training structure in eval mode, all decoder
+stacks run as the research code does at inference).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import admap
+from admap.benchmarks.common import gemm_gflops, machine, summarize
+from admap.config.presets import get_config
+from admap.config.resolve import resolve_config
+from admap.deploy.elements import elements_for
+from admap.deploy.frame_inputs import frame_inputs
+from admap.deploy.memory import peak_rss_mb, rss_mb
+from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchBackend, TorchScriptBackend
+from admap.deploy.strip import strip_for_deploy
+
+STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
+          ("DepthNet", ("pts_bbox_head.transformer.encoder.depth_net",)),
+          ("LSS geometry+pooling", ("pts_bbox_head.transformer.encoder",)),
+          ("voxelization", ("lidar_modal_extractor.voxelize",)),
+          ("sparse encoder", ("lidar_modal_extractor.backbone",)),
+          ("fuser", ("pts_bbox_head.transformer.fuser",)),
+          ("MPN", ("pts_bbox_head.neck",))]
+FLOP_KEYS = {"image backbone+FPN": ("ResNet", "FPN"), "DepthNet": ("LSSTransform.depth_net",),
+             "LSS geometry+pooling": ("LSSTransform",), "sparse encoder": ("LidarBranch.backbone",),
+             "fuser": ("ConvFuser",), "MPN": ("FastPN",), "decoder": ("MapTRDecoder",)}
+
+
+class RssSampler:
+    """Samples RSS every few ms and attributes the maximum to the active backend."""
+
+    def __init__(self):
+        self.active: str | None = None
+        self.peak: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.wait(0.005):
+            if self.active is not None:
+                self.peak[self.active] = max(self.peak.get(self.active, 0.0), rss_mb())
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def synthetic_frame(seed: int):
+    """The fixed realistic frame of a run: one synthetic scene (six 1600x900 images, a 10-sweep cloud)."""
+    from admap.data.synthetic import generate_frame
+
+    return generate_frame(seed)
+
+
+class _Official(TorchBackend):
+    """The research code's inference: full structure, all stacks, then decode the final one."""
+
+    output_names = ["scores", "labels", "pts"]
+
+    def __init__(self, model, names):
+        self.model, self.input_names = model, names
+
+    def _call(self, *args):
+        full = self.model.forward_full(*args)
+        dec = self.model.pts_bbox_head.coder.decode(full["final_cls_logits"], full["final_pts_norm"])
+        return dec["scores"], dec["labels"], dec["pts"]
+
+
+def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int):
+    if backend == "torch":
+        return EagerBackend(stripped, threads)
+    if backend == "ts":
+        return TorchScriptBackend(md, threads)
+    if backend == "ort":
+        return OrtBackend(md, threads, spin=False)  # backends interleave: no busy-waiting
+    return _Official(model, names)
+
+
+def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path) -> float | None:
+    """Peak RSS of a fresh process that loads only this backend and runs the frame twice."""
+    cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend, "--probe", backend,
+           "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    for line in reversed(res.stdout.splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)["peak_rss_mb"]
+    print(f"warning: RSS probe for {backend} failed: {res.stderr[-500:]}", file=sys.stderr)
+    return None
+
+
+def stage_breakdown(model, inputs: dict, iters: int) -> list[dict]:
+    """Per-stage ms (module hooks) and GFLOP (torch FLOP counter) of the eager deploy model."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    names = [k for k in inputs]
+    args = {k: torch.from_numpy(v) for k, v in inputs.items()}
+    modules = dict(model.named_modules())
+    stack = model.pts_bbox_head.final_stack
+    stages = list(STAGES) + [(f"decoder stack {stack}", (f"pts_bbox_head.transformer.decoder.{stack}",))]
+    times = {s: 0.0 for s, _ in stages}
+    starts: dict[str, float] = {}
+    handles = []
+    for stage, paths in stages:
+        for p in paths:
+            if p not in modules:
+                continue
+            mod = modules[p]
+
+            def pre(_m, _a, stage=stage, p=p):
+                starts[p] = time.perf_counter()
+
+            def post(_m, _a, _o, stage=stage, p=p):
+                times[stage] += time.perf_counter() - starts.pop(p)
+            handles += [mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)]
+    total = 0.0
+    with torch.inference_mode():
+        model.forward_deploy(**args)
+        for s in times:
+            times[s] = 0.0
+        for _ in range(iters):
+            t = time.perf_counter()
+            model.forward_deploy(**args)
+            total += time.perf_counter() - t
+    for h in handles:
+        h.remove()
+    times["LSS geometry+pooling"] -= times["DepthNet"]
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model.forward_deploy(**args)
+    counts = {k: sum(v.values()) for k, v in counter.get_flop_counts().items()}
+    flops = {s: sum(counts.get(k, 0) for k in keys) for s, keys in FLOP_KEYS.items()}
+    flops["LSS geometry+pooling"] -= flops["DepthNet"]
+    flops[f"decoder stack {stack}"] = flops.pop("decoder")
+    rows, accounted, accounted_flops = [], 0.0, 0
+    for stage, _ in stages:
+        if stage in ("voxelization", "sparse encoder", "fuser") and not model.cfg.fusion:
+            continue
+        ms = times[stage] / iters * 1e3
+        gf = flops.get(stage, 0) / 1e9
+        accounted += ms
+        accounted_flops += flops.get(stage, 0)
+        rows.append({"stage": stage, "ms": ms, "gflop": gf, "gflops_per_s": gf / (ms / 1e3) if ms else 0.0})
+    rest_ms = total / iters * 1e3 - accounted
+    rest_gf = (counts.get("Global", 0) - accounted_flops) / 1e9
+    rows.append({"stage": "head+decode (rest)", "ms": rest_ms, "gflop": rest_gf,
+                 "gflops_per_s": rest_gf / (rest_ms / 1e3) if rest_ms > 0 else 0.0})
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="benchmarks/fps.py", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", help="exported model directory (from export/to_onnx.py)")
+    ap.add_argument("--config", default=None, help="preset to export with random weights (default nuscenes_fusion)")
+    ap.add_argument("--backends", default="torch,ts,ort,official")
+    ap.add_argument("--warmup", type=int, default=None)
+    ap.add_argument("--iters", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--json", help="write every figure as JSON here")
+    ap.add_argument("--plot", help="write latency distributions and the stage breakdown as PNG")
+    ap.add_argument("--quick", action="store_true", help="tiny_fusion, few iterations (smoke test)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-rss-probe", action="store_true",
+                    help="skip the per-backend peak-RSS probes (one fresh process per backend)")
+    ap.add_argument("--probe", help=argparse.SUPPRESS)
+    ap.add_argument("--probe-inputs", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    config = args.config or ("tiny_fusion" if args.quick else "nuscenes_fusion")
+    warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
+    iters = args.iters if args.iters is not None else (3 if args.quick else 8)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    unknown = set(backends) - {"torch", "ts", "ort", "official"}
+    if unknown:
+        ap.error(f"unknown backend(s) {sorted(unknown)}")
+    torch.set_num_threads(args.threads)
+    tmp = None
+    if args.model:
+        md = ModelDir.open(args.model)
+        cfg = get_config(md.manifest["config"])
+        weights = md.manifest.get("weights", {})
+        if weights.get("init") != "random" and ({"torch", "official"} & set(backends)):
+            print("note: eager backends need the checkpoint's weights; rebuilding with the manifest's "
+                  "config and seed 0 random weights for them (timing is weight-independent)")
+        seed = int(weights.get("seed", 0))
+    else:
+        cfg = resolve_config(config)
+        seed = args.seed
+        tmp = tempfile.TemporaryDirectory(prefix="admap_fps_")
+        from admap.deploy.export import export_model
+
+        print(f"exporting {cfg.name} with random weights (seed {seed}) ...", flush=True)
+        export_model(config=cfg, init="random", seed=seed, out=Path(tmp.name) / cfg.name)
+        tmp_dir = Path(tmp.name) / cfg.name
+        md = ModelDir.open(tmp_dir)
+    model = stripped = None
+    if not args.probe or args.probe in ("torch", "official"):
+        model = admap.build_model(cfg, seed=seed).eval()
+        stripped = strip_for_deploy(model)[0]
+    names = [s["name"] for s in md.manifest["inputs"]]
+    runners = {b: make_runner(b, md, model, stripped, names, args.threads) for b in backends}
+
+    if args.probe:
+        with np.load(args.probe_inputs) as z:
+            inputs = {k: z[k] for k in z.files}
+        for _ in range(2):
+            runners[args.probe].run(inputs)
+        print(json.dumps({"peak_rss_mb": peak_rss_mb()}))
+        return 0
+    frame = synthetic_frame(args.seed)
+    inputs = frame_inputs(frame, cfg).arrays
+    print(f"threads: torch={torch.get_num_threads()} ort intra_op={args.threads} (same for all backends)")
+    model_t = {b: [] for b in runners}
+    e2e_t = {b: [] for b in runners}
+    with RssSampler() as rss:
+        for _ in range(warmup):
+            for b, r in runners.items():
+                rss.active = b
+                r.run(inputs)
+        for _ in tqdm(range(iters), desc="timed rounds", unit="round"):
+            for b, r in runners.items():
+                rss.active = b
+                t0 = time.perf_counter()
+                x = frame_inputs(frame, cfg).arrays
+                t1 = time.perf_counter()
+                out = r.run(x)
+                t2 = time.perf_counter()
+                elements_for(cfg, out)
+                t3 = time.perf_counter()
+                model_t[b].append(t2 - t1)
+                e2e_t[b].append(t3 - t0)
+        rss.active = None
+    probes = {}
+    if not args.no_rss_probe:
+        with tempfile.TemporaryDirectory() as d:
+            np.savez(Path(d) / "inputs.npz", **inputs)
+            probes = {b: rss_probe(b, md.path, args.threads, Path(d) / "inputs.npz") for b in runners}
+    gemm = gemm_gflops()
+    stages = stage_breakdown(stripped, inputs, max(1, iters // 2))
+    total_gf = sum(r["gflop"] for r in stages)
+    floor_ms = total_gf / gemm * 1e3
+    res = {"config": cfg.name, "weights": "random (seeded)" if md.manifest["weights"].get("init") == "random"
+           else md.manifest["weights"], "warmup": warmup, "iters": iters, "threads": args.threads,
+           "method": __doc__.split("Method (printed with the results):")[1].split("Backends:")[0].strip(),
+           "backends": {}, "gemm_gflops_per_s": gemm, "stages": stages, "total_gflop": total_gf,
+           "floor_ms": floor_ms,
+           "machine": {**machine(), "onnxruntime": __import__("onnxruntime").__version__,
+                       "admap": admap.__version__}}
+    base = summarize(model_t["torch"])["mean_ms"] if "torch" in model_t else None
+    for b in runners:
+        mdl, e2e = summarize(model_t[b]), summarize(e2e_t[b])
+        res["backends"][b] = {"model": mdl, "end_to_end": e2e, "peak_rss_mb": probes.get(b),
+                              "rss_while_running_mb": rss.peak.get(b, 0.0),
+                              "model_ratio_to_torch": mdl["mean_ms"] / base if base else None,
+                              "e2e_over_floor": e2e["mean_ms"] / floor_ms if floor_ms else None}
+    print_table(res)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    if args.plot:
+        plot(res, model_t, args.plot)
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+def print_table(res: dict) -> None:
+    print(f"\nADMap FPS harness: {res['config']} ({res['weights']}), batch size 1, "
+          f"{res['iters']} timed runs after {res['warmup']} warm-up, {res['threads']} threads")
+    print("Method: " + " ".join(res["method"].split()))
+    hdr = f"{'backend':<10}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}{'e2e FPS':>9}{'peak RSS':>10}{'x torch':>9}"
+    print("\nlatency (ms)\n" + hdr)
+    for b, r in res["backends"].items():
+        m, e = r["model"], r["end_to_end"]
+        ratio = f"{r['model_ratio_to_torch']:.2f}" if r["model_ratio_to_torch"] else "-"
+        print(f"{b:<10}{m['mean_ms']:9.1f}{m['median_ms']:9.1f}{m['p90_ms']:9.1f}{m['p99_ms']:9.1f}"
+              f"{m['fps']:8.2f}{e['mean_ms']:10.1f}{e['fps']:9.2f}{_mb(r['peak_rss_mb']):>10}{ratio:>9}")
+    print(f"\nstage breakdown (PyTorch eager deploy model); GEMM rate {res['gemm_gflops_per_s']:.1f} GFLOP/s")
+    print(f"{'stage':<24}{'ms':>9}{'GFLOP':>9}{'GFLOP/s':>10}")
+    for r in res["stages"]:
+        print(f"{r['stage']:<24}{r['ms']:9.1f}{r['gflop']:9.2f}{r['gflops_per_s']:10.1f}")
+    print(f"total {res['total_gflop']:.1f} GFLOP -> floor {res['floor_ms']:.1f} ms at the GEMM rate")
+    for b, r in res["backends"].items():
+        print(f"  {b}: end-to-end / floor = {r['e2e_over_floor']:.2f}")
+    if "official" in res["backends"] and "torch" in res["backends"]:
+        o, t = res["backends"]["official"]["model"]["mean_ms"], res["backends"]["torch"]["model"]["mean_ms"]
+        print(f"  stripped / official-style latency = {t / o:.2f}")
+
+
+def _mb(v) -> str:
+    return f"{v:.0f}M" if v else "-"
+
+
+def plot(res: dict, samples: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.5))
+    a.boxplot([np.array(v) * 1e3 for v in samples.values()], tick_labels=list(samples))
+    a.set_ylabel("model latency (ms)")
+    a.set_title(f"{res['config']}: batch-1 latency per backend")
+    st = res["stages"]
+    b.barh([r["stage"] for r in st], [r["ms"] for r in st])
+    b.invert_yaxis()
+    b.set_xlabel("ms (PyTorch eager)")
+    b.set_title("stage breakdown")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

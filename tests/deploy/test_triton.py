@@ -1,0 +1,119 @@
+"""admap.deploy.triton: the config.pbtxt and the checks of a Triton model-repository entry."""
+import shutil
+
+import pytest
+
+from admap.config.presets import PRESETS
+from admap.deploy.specs import input_specs, output_specs
+from admap.deploy.triton import check_triton_entry, model_config_pb2, parse_config, triton_config
+
+CONFIGS = ["tiny_fusion", "tiny_camera"]
+TYPES = {"float32": "TYPE_FP32", "int64": "TYPE_INT64"}
+
+
+def _entry(tmp_path, config: str, dirname: str | None = None, name: str | None = "=dir"):
+    """A model-repository entry: ``<dirname>/config.pbtxt`` and a placeholder ``1/model.onnx``."""
+    d = tmp_path / (dirname or f"admap_{config}")
+    (d / "1").mkdir(parents=True)
+    (d / "1" / "model.onnx").write_bytes(b"placeholder")
+    (d / "config.pbtxt").write_text(triton_config(PRESETS[config], d.name if name == "=dir" else name))
+    return d
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_entry_passes_and_matches_specs(tmp_path, config):
+    cfg = PRESETS[config]
+    d = _entry(tmp_path, config)
+    assert check_triton_entry(d) == []
+    pb2 = model_config_pb2()
+    parsed = parse_config((d / "config.pbtxt").read_text())
+    assert parsed.name == d.name
+    assert parsed.backend == "onnxruntime" and parsed.platform == ""
+    assert parsed.max_batch_size == 0
+    assert parsed.default_model_filename == "model.onnx"
+    assert [g.kind for g in parsed.instance_group] == [pb2.ModelInstanceGroup.KIND_CPU]
+    for got, specs in ((parsed.input, input_specs(cfg)), (parsed.output, output_specs(cfg))):
+        assert [t.name for t in got] == [s.name for s in specs]
+        assert [pb2.DataType.Name(t.data_type) for t in got] == [TYPES[s.dtype] for s in specs]
+        assert [list(t.dims) for t in got] == [[d if isinstance(d, int) else -1 for d in s.shape] for s in specs]
+    names = [t.name for t in parsed.input]
+    if cfg.fusion:
+        assert list(parsed.input[names.index("points")].dims) == [-1, cfg.lidar_in_channels]
+    else:
+        assert "points" not in names
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_no_name_leaves_it_to_the_directory(tmp_path, config):
+    text = triton_config(PRESETS[config], None)
+    assert not any(line.strip().startswith("name:") and not line.startswith(" ") for line in text.splitlines())
+    assert parse_config(text).name == ""
+    d = _entry(tmp_path, config, dirname="any_directory_name", name=None)
+    assert check_triton_entry(d) == []
+
+
+def test_name_differing_from_directory(tmp_path):
+    d = _entry(tmp_path, "tiny_fusion", dirname="served_as", name="admap_tiny_fusion")
+    problems = check_triton_entry(d)
+    assert len(problems) == 1
+    assert "admap_tiny_fusion" in problems[0] and "served_as" in problems[0] and "name" in problems[0]
+
+
+def test_missing_model_file(tmp_path):
+    d = _entry(tmp_path, "tiny_fusion")
+    (d / "1" / "model.onnx").unlink()
+    problems = check_triton_entry(d)
+    assert len(problems) == 1 and "1/model.onnx" in problems[0] and "missing" in problems[0]
+
+
+def test_non_numeric_version_dir_only(tmp_path):
+    d = _entry(tmp_path, "tiny_fusion")
+    shutil.move(str(d / "1"), str(d / "v1"))
+    problems = check_triton_entry(d)
+    assert len(problems) == 1 and "version" in problems[0] and "v1" in problems[0]
+
+
+def test_leading_zero_version_dir_is_ignored(tmp_path):
+    d = _entry(tmp_path, "tiny_camera")
+    shutil.move(str(d / "1"), str(d / "01"))
+    problems = check_triton_entry(d)
+    assert len(problems) == 1 and "version" in problems[0] and "01" in problems[0]
+
+
+def test_garbled_pbtxt(tmp_path):
+    d = _entry(tmp_path, "tiny_fusion")
+    text = (d / "config.pbtxt").read_text()
+    (d / "config.pbtxt").write_text(text.replace("max_batch_size: 0", "max_batch_size 0 }{").replace("input [", "inptu ["))
+    problems = check_triton_entry(d)
+    assert len(problems) == 1 and "config.pbtxt" in problems[0] and "parse" in problems[0]
+
+
+def test_missing_config(tmp_path):
+    d = _entry(tmp_path, "tiny_fusion")
+    (d / "config.pbtxt").unlink()
+    problems = check_triton_entry(d)
+    assert len(problems) == 1 and "config.pbtxt" in problems[0] and "missing" in problems[0]
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda t: t.replace('backend: "onnxruntime"', 'backend: "onnx"'), ("backend", "onnx")),
+    (lambda t: t.replace('backend: "onnxruntime"\n', ""), ("backend/platform", "neither")),
+    (lambda t: t.replace('backend: "onnxruntime"', 'backend: "onnxruntime"\nplatform: "pytorch_libtorch"'),
+     ("platform", "pytorch_libtorch")),
+    (lambda t: t.replace("max_batch_size: 0", "max_batch_size: 4"), ("max_batch_size", "4")),
+    (lambda t: t.replace("data_type: TYPE_INT64", "data_type: TYPE_INVALID"), ("labels", "data_type")),
+    (lambda t: t.replace("dims: [ 1, 4, 4 ]", "dims: [ ]"), ("lidar2ego", "dims")),
+    (lambda t: t.replace('name: "camera2ego"', 'name: "img"'), ("img", "more than one")),
+    (lambda t: t.replace('default_model_filename: "model.onnx"', 'default_model_filename: "graph.onnx"'),
+     ("1/graph.onnx", "missing")),
+], ids=["unknown_backend", "no_backend", "platform_of_other_backend", "batching", "invalid_dtype", "no_dims",
+        "duplicate_name", "other_filename"])
+def test_config_rules(tmp_path, edit, words):
+    d = _entry(tmp_path, "tiny_fusion")
+    text = (d / "config.pbtxt").read_text()
+    edited = edit(text)
+    assert edited != text
+    (d / "config.pbtxt").write_text(edited)
+    problems = check_triton_entry(d)
+    assert len(problems) == 1, problems
+    assert all(w in problems[0] for w in words), problems[0]
