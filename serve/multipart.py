@@ -36,6 +36,15 @@ def _latin1(b: bytes) -> str:
     return b.decode("latin-1")
 
 
+def _text(b: bytes) -> str:
+    """A part or file name: UTF-8, as browsers (HTML5), httpx and requests send it; latin-1 when
+    it is not UTF-8, so any byte string still names the part."""
+    try:
+        return b.decode("utf-8")
+    except UnicodeDecodeError:
+        return b.decode("latin-1")
+
+
 class _Collector:
     def __init__(self, max_parts: int, part_limits: Mapping[str, tuple[int, str]], default_part_limit: int,
                  allowed: Optional[tuple[str, ...]] = None):
@@ -66,7 +75,7 @@ class _Collector:
         if b"name" not in opts or not opts[b"name"]:
             raise ApiError(400, "malformed_body", "body", "a multipart part has no Content-Disposition name",
                            'every part needs Content-Disposition: form-data; name="PART"')
-        name = _latin1(opts[b"name"])
+        name = _text(opts[b"name"])
         if self.allowed is not None and name not in self.allowed:
             raise ApiError(422, "unexpected_part", name, f"unexpected part {name!r}",
                            "parts " + ", ".join(self.allowed))
@@ -77,7 +86,7 @@ class _Collector:
             raise ApiError(422, "too_many_parts", "body", f"more than {self.max_parts} parts",
                            f"at most {self.max_parts} parts: one per camera, calibration, points")
         ctype = self._headers.get(b"content-type")
-        self._part = Part(name, _latin1(opts[b"filename"]) if b"filename" in opts else None,
+        self._part = Part(name, _text(opts[b"filename"]) if b"filename" in opts else None,
                           _latin1(parse_options_header(ctype)[0]).lower() if ctype else None)
         self._limit, self._limit_text = self.part_limits.get(
             name, (self.default_part_limit, f"at most {self.default_part_limit} bytes"))
@@ -147,6 +156,12 @@ async def read_multipart(request: Request, *, max_body: int, timeout_s: float, m
     """All parts of the request body by name (only ``allowed`` names, if given); raises
     :class:`ApiError` (400/408/413/415/422)."""
     boundary = multipart_boundary(request.headers.get("content-type"), expected)
+    collector = _Collector(max_parts, part_limits, max_body, allowed)
+    try:
+        parser = MultipartParser(boundary, collector.callbacks())
+    except FormParserError as exc:   # e.g. a boundary over python-multipart's 256 bytes
+        raise ApiError(400, "malformed_body", "content-type", f"unusable multipart boundary ({exc})",
+                       "a boundary of 1 to 70 characters (RFC 2046)") from None
     deadline = time.monotonic() + timeout_s
     request.scope[BODY_READ] = True
     stream = request.stream()
@@ -163,8 +178,6 @@ async def read_multipart(request: Request, *, max_body: int, timeout_s: float, m
             if declared_n <= DRAIN_FACTOR * max_body:
                 await _drain(stream, declared_n, deadline)
             raise too_large
-    collector = _Collector(max_parts, part_limits, max_body, allowed)
-    parser = MultipartParser(boundary, collector.callbacks())
     received = 0
     try:
         async with asyncio.timeout(max(0.0, deadline - time.monotonic())):

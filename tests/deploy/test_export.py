@@ -16,7 +16,7 @@ from admap.deploy.strip import DeployModule, strip_for_deploy
 from admap.deploy.sample_inputs import lidar_points, sample_inputs
 from admap.deploy.export import ExportError, check_parity
 from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
-from admap.deploy.triton import check_triton_entry
+from admap.deploy.triton import check_triton_entry, model_config_pb2
 
 from tests import REPO
 
@@ -163,8 +163,8 @@ def test_exported_directory_is_a_triton_entry(fusion_dir, camera_dir):
 
 def test_triton_config_matches_graph(fusion_dir):
     from google.protobuf import text_format
-    from tritonclient.grpc import model_config_pb2 as pb
 
+    pb = model_config_pb2()
     cfg = text_format.Parse((fusion_dir / "config.pbtxt").read_text(), pb.ModelConfig())
     assert cfg.backend == "onnxruntime" and cfg.max_batch_size == 0 and cfg.name == fusion_dir.name
     assert (fusion_dir / "1" / cfg.default_model_filename).is_file()

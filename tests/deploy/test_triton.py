@@ -46,7 +46,7 @@ def test_entry_passes_and_matches_specs(tmp_path, config):
 @pytest.mark.parametrize("config", CONFIGS)
 def test_no_name_leaves_it_to_the_directory(tmp_path, config):
     text = triton_config(PRESETS[config], None)
-    assert not any(line.strip().startswith("name:") and not line.startswith(" ") for line in text.splitlines())
+    assert not any(line.startswith("name:") for line in text.splitlines())  # tensor names are indented
     assert parse_config(text).name == ""
     d = _entry(tmp_path, config, dirname="any_directory_name", name=None)
     assert check_triton_entry(d) == []

@@ -95,7 +95,10 @@ def test_bad_inputs_name_the_field(field, mutate, match):
 
 
 def test_camera_model_rejects_points_and_accepts_3x3_intrinsics():
-    model = build_model("tiny_camera", seed=0).eval()
+    # the export formulation: its BEV sum (scatter_add) adds in a fixed order, while the eager
+    # index_put(accumulate=True) order varies between multi-threaded runs, so the exact
+    # comparison below would be flaky
+    model = build_model("tiny_camera", seed=0, exportable=True).eval()
     d = sample_inputs(model.cfg)
     with pytest.raises(InputError, match="no points"):
         model.predict(*_args(d)[:5], torch.zeros(3, 5))

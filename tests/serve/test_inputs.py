@@ -145,6 +145,21 @@ CASES = {
                                 422, "score_threshold", "invalid_field"),
     "score_threshold_not_a_number": (lambda f: {"files": parts_of(f), "params": {"score_threshold": "abc"}},
                                      422, "score_threshold", "invalid_field"),
+    # found by tests/serve/test_schemathesis.py: an integer no float64 holds (JSON allows it;
+    # numpy raised OverflowError, a 500)
+    "calibration_integer_beyond_float64": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
+        f, _set(["cameras", "CAM_BACK_LEFT", "camera2ego", 1, 3], 10 ** 400))})},
+        422, "calibration.cameras.CAM_BACK_LEFT.camera2ego", "invalid_field"),
+    "calibration_integer_beyond_float64_lidar2ego": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
+        f, _set(["lidar2ego", 2, 3], -(10 ** 309)))})}, 422, "calibration.lidar2ego", "invalid_field"),
+    # found probing what the fuzzing cannot send: a part name that is not ASCII is named as
+    # sent (UTF-8), not as latin-1 mojibake ("CAM_FRÃ\x96NT")
+    "non_ascii_part_name": (lambda f: {"files": parts_of(f, extra=[("CAM_FRÖNT", ("x.jpg", f["CAM_FRONT.jpg"],
+                                                                                  "image/jpeg"))])},
+                            422, "CAM_FRÖNT", "unexpected_part"),
+    # a boundary python-multipart refuses (> 256 bytes) was a 500 from the parser's constructor
+    "boundary_too_long": (lambda f: {"content": b"--" + b"B" * 300 + b"\r\n", "headers": {
+        "content-type": "multipart/form-data; boundary=" + "B" * 300}}, 400, "content-type", "malformed_body"),
 }
 
 

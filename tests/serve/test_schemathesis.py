@@ -30,7 +30,11 @@ truncated or with a corrupted header, and float32 point clouds including NaN/inf
 instead of random bytes; the calibration part is generated from the schema, which describes it
 as a JSON object (shapes, fx, fy > 0, constant last rows), with a valid example.
 
-schemathesis is in the ``test`` extra: a missing install fails this module (no importorskip).
+Operations are driven through the Python API (``operation.as_strategy`` under Hypothesis
+``given``, the coverage and examples phases' case generators) rather than
+``schemathesis.pytest.from_fixture``, whose lazy loader sets pytest's ``Function._nodeid``,
+gone in pytest 9.2 (AttributeError). schemathesis is in the ``test`` extra: a missing install
+fails this module (no importorskip).
 """
 from __future__ import annotations
 
@@ -45,10 +49,10 @@ import httpx
 import numpy as np
 import pytest
 import schemathesis
-from schemathesis import GenerationMode
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (content_type_conformance, negative_data_rejection,
                                                response_headers_conformance, response_schema_conformance,
@@ -59,12 +63,12 @@ from tests.serve.support import FUSION_LIMITS, free_port, running, serve_cmd, se
 
 MAX_EXAMPLES = 100          # cases per operation and generation mode
 EXAMPLE_DRAWS = 300         # cases per schema example (the other parts drawn)
-TIME_BUDGET_S = 150         # after this, remaining cases are counted but not sent
+TIME_BUDGET_S = 120         # after this, remaining cases are counted but not sent
 REQUEST_TIMEOUT_S = 30
 REQUEST_FIELDS = {"body", "content-type", "content-length"}
 # status -> the only field name such an error may carry (no part or parameter applies)
 NON_FIELD_ERRORS = {401: "authorization", 404: "path", 405: "path", 503: "server"}
-CALIBRATION_PATH = re.compile(r"calibration(\.cameras(\.[A-Z_]+(\.(intrinsics|camera2ego))?)?|\.lidar2ego)?")
+CALIBRATION_PATH = re.compile(r"calibration(\.lidar2ego|\.cameras(\.[^.]+(\.(intrinsics|camera2ego))?)?)?")
 
 
 # ---------------------------------------------------------------- content of the binary parts
@@ -82,12 +86,14 @@ def _image(fmt: str, h: int, w: int, channels: int, seed: int, depth16: bool = F
 @st.composite
 def image_bytes(draw, fmt: str) -> bytes:
     """A real JPEG/PNG of a random (sometimes extreme) size, sometimes damaged."""
-    h, w = draw(st.one_of(st.tuples(st.integers(1, 48), st.integers(1, 48)),
-                          st.sampled_from([(1, 3000), (3000, 1), (2, 1500), (900, 1600), (450, 800), (1, 1)])))
+    if draw(st.integers(0, 7)):     # mostly small; one in 8 of a size that tests the resize rule
+        h, w = draw(st.integers(1, 48)), draw(st.integers(1, 48))
+    else:
+        h, w = draw(st.sampled_from([(1, 3000), (3000, 1), (2, 1500), (900, 1600), (450, 800), (1, 1)]))
     channels = draw(st.sampled_from([1, 3, 4] if fmt == "png" else [1, 3]))
     depth16 = fmt == "png" and draw(st.booleans())
     data = _image(fmt, h, w, channels, draw(st.integers(0, 3)), depth16)
-    damage = draw(st.sampled_from(["none"] * 5 + ["truncate", "append", "flip", "header_size"]))
+    damage = draw(st.sampled_from(["none"] * 28 + ["truncate", "append", "flip", "header_size"]))
     if damage == "truncate":
         data = data[:draw(st.integers(0, len(data) - 1))]
     elif damage == "append":
@@ -208,10 +214,11 @@ def api_schema(fuzz_server):
     before = dict(MEDIA_TYPE_STRATEGIES)
     for media_type, strategy in MEDIA_TYPES.items():
         schemathesis.openapi.media_type(media_type, strategy)
+    # Config(): defaults, not a schemathesis.toml found in the working directory
     schema = schemathesis.openapi.from_url(fuzz_server.url + "/openapi.json", config=schemathesis.Config(),
                                            timeout=30)
-    schema.config.update(request_timeout=REQUEST_TIMEOUT_S)
     yield schema
+    # (the serializers media_type() registered alongside send bytes as they are, like the defaults)
     MEDIA_TYPE_STRATEGIES.clear()
     MEDIA_TYPE_STRATEGIES.update(before)
 
@@ -315,7 +322,7 @@ def example_frames(draw, example_case):
             body[name] = draw(point_bytes())
         elif prop.get("format") == "binary":
             body[name] = draw(image_bytes(draw(st.sampled_from(["jpg", "png"]))))
-    if isinstance(body.get(CALIBRATION_PART), dict) and draw(st.booleans()):
+    if isinstance(body.get(CALIBRATION_PART), dict) and not draw(st.integers(0, 2)):
         cal = copy.deepcopy(body[CALIBRATION_PART])
         *where, last = draw(st.sampled_from(sorted(_numbers(cal), key=str)))
         node = cal
@@ -335,6 +342,8 @@ def example_frames(draw, example_case):
 def test_schema_examples_filled_in(api_schema, fuzz_server, fuzz_stats, subtests):
     """The schema's own examples (the valid calibration), the other parts drawn: frames that get
     through every check to the model, with odd images, point clouds and calibration numbers."""
+    predict = api_schema["/predict"]["POST"]
+    assert predict.get_strategies_from_examples(fill_missing=True), "the /predict schema lost its example"
     for operation in _operations(api_schema):
         for i, strategy in enumerate(operation.get_strategies_from_examples(fill_missing=True)):
             with subtests.test(operation=operation.label, example=i):

@@ -52,10 +52,10 @@ def _export_keys(points: Tensor, dims: Sequence[int], voxel_size: Sequence[float
     points (cell inside the grid, every channel finite), for the export formulation.
 
     Each axis is one 1-D column with scalar constants, which ONNX Runtime runs on its fast
-    elementwise paths (broadcasting over an (N, 3) block ran several times slower). The
-    cells are the official ``floor((p - min) / size)`` in float32; ``0 <= c <= d - 1`` is
-    false for NaN, and ``x - x == 0`` tests finiteness. Keys of dropped points are
-    meaningless and must be ignored.
+    elementwise paths (broadcasting over an (N, 3) block ran slower). The cells are the
+    official ``floor((p - min) / size)`` in float32; ``0 <= c <= d - 1`` is false for NaN,
+    and ``x - x == 0`` tests finiteness. Keys of dropped points are meaningless and must be
+    ignored.
     """
     vs = np.asarray(voxel_size, dtype=np.float32)
     lo = np.asarray(point_cloud_range[:3], dtype=np.float32)
