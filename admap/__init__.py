@@ -1,6 +1,6 @@
 """admap: ADMap / MapTR vectorized HD-map models in plain PyTorch, ready to deploy."""
-from admap.config.presets import PRESETS, ADMapConfig, get_config
 from admap.config.official import UnsupportedConfigError, config_from_official
+from admap.config.presets import PRESETS, ADMapConfig, get_config
 
 __version__ = "0.1.0"
 

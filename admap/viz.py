@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -111,7 +111,7 @@ def _draw_camera(ax, frame: SensorFrame, name: str, gt, preds, scale: float) -> 
     ax.axis("off")
 
 
-def render(frame: SensorFrame, predictions: Optional[Sequence[MapElement]] = None,
+def render(frame: SensorFrame, predictions: Sequence[MapElement] | None = None,
            score_threshold: float = 0.3, out=None, dpi: int = 100):
     """Draw the BEV and camera panels; save a PNG to ``out`` if given; return the Figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg

@@ -33,7 +33,7 @@ from . import __version__
 from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError, invalid
 from .multipart import drain_unread, read_multipart
 from .predictor import CALIBRATION_PART, MAX_CALIBRATION_BYTES, POINTS_PART, Predictor
-from .schemas import ErrorResponse, ModelSummary, PredictResponse, Readiness
+from .schemas import ErrorResponse, Health, ModelSummary, PredictResponse, Readiness
 from .settings import Settings, SettingsError, from_env
 
 log = logging.getLogger("serve")
@@ -216,7 +216,8 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
         (400, "malformed multipart body"), (401, "missing or wrong bearer token"), (408, "body too slow"),
         (413, "body, part, image or point count over a limit"), (415, "not multipart/form-data, or a part of "
          "the wrong Content-Type"), (422, "a part is missing, extra or invalid"),
-        (500, "internal error"), (503, "queue full; retry after Retry-After seconds"))}
+        (500, "internal error"), (503, "queue full; retry after Retry-After seconds"))
+        if code != 401 or settings.api_token is not None}
 
     @app.exception_handler(ApiError)
     async def on_api_error(request: Request, exc: ApiError):
@@ -253,8 +254,8 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
         check_calibration_numbers(files["calibration.json"])
         return predictor.prepare(files, dims)
 
-    @app.get("/healthz", summary="Liveness: the process answers")
-    async def healthz() -> dict:
+    @app.get("/healthz", summary="Liveness: the process answers", response_model=Health)
+    async def healthz():
         return {"status": "alive"}
 
     @app.get("/readyz", summary="Readiness: model loaded and warmed, queue not full",
@@ -272,7 +273,9 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
 
     @app.post("/predict", summary="Map elements of one sensor frame", response_model=PredictResponse,
               responses=error_responses, openapi_extra=predict_openapi(predictor),
-              description=frame_format_doc(predictor), dependencies=[Depends(require_token)])
+              description=frame_format_doc(predictor),
+              # the bearer scheme is in the schema only when a token is enforced
+              dependencies=[Depends(require_token)] if settings.api_token is not None else [])
     async def predict(request: Request, score_threshold: Optional[float] = Query(
             None, ge=0.0, le=1.0, allow_inf_nan=False,
             description=f"keep elements with score >= this (default {settings.score_threshold}, ADMAP_SCORE_THRESHOLD)")):

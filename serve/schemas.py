@@ -1,7 +1,7 @@
 """Response shapes, for the OpenAPI schema and the docs (the app writes the JSON itself)."""
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -49,6 +49,10 @@ class ErrorDetail(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorDetail
+
+
+class Health(BaseModel):
+    status: Literal["alive"] = Field(description="always \"alive\": the process answers")
 
 
 class Readiness(BaseModel):

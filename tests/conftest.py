@@ -4,11 +4,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests import REPO
+
 pytest_plugins = ["tests.serve.support"]
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
-
-from tests import REPO
 
 
 def _golden_root() -> Path:

@@ -7,7 +7,6 @@ better than its own random initialisation, and drive ``scripts/demo.py`` (export
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,8 +15,8 @@ from admap import PRESETS
 from admap.modeling.checkpoint import DEMO_CHECKPOINT, demo_checkpoint, load_model, read_checkpoint
 from admap.modeling.model import build_model
 from admap.training.train import evaluate_model, load_samples, summary
-
 from tests import REPO
+
 # Unseen frames: training used seed 0 (frames 0-299), its evaluation seed 1000.
 HELD_OUT_SEED, HELD_OUT_FRAMES = 3000, range(8)
 MIN_MAP = 0.12  # measured 0.176 on these frames (held-out seed 1000: 0.126)

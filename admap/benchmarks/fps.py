@@ -113,8 +113,8 @@ def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int
 
 def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path) -> float | None:
     """Peak RSS of a fresh process that loads only this backend and runs the frame twice."""
-    cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend, "--probe", backend,
-           "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
+    cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend,
+           "--probe", backend, "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     for line in reversed(res.stdout.splitlines()):
         if line.startswith("{"):
@@ -127,7 +127,6 @@ def stage_breakdown(model, inputs: dict, iters: int) -> list[dict]:
     """Per-stage ms (module hooks) and GFLOP (torch FLOP counter) of the eager deploy model."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    names = [k for k in inputs]
     args = {k: torch.from_numpy(v) for k, v in inputs.items()}
     modules = dict(model.named_modules())
     stack = model.pts_bbox_head.final_stack
@@ -302,7 +301,8 @@ def print_table(res: dict) -> None:
     print(f"\nADMap FPS harness: {res['config']} ({res['weights']}), batch size 1, "
           f"{res['iters']} timed runs after {res['warmup']} warm-up, {res['threads']} threads")
     print("Method: " + " ".join(res["method"].split()))
-    hdr = f"{'backend':<10}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}{'e2e FPS':>9}{'peak RSS':>10}{'x torch':>9}"
+    hdr = (f"{'backend':<10}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}"
+           f"{'e2e FPS':>9}{'peak RSS':>10}{'x torch':>9}")
     print("\nlatency (ms)\n" + hdr)
     for b, r in res["backends"].items():
         m, e = r["model"], r["end_to_end"]

@@ -39,7 +39,6 @@ import argparse
 import copy
 import json
 import math
-import platform
 import statistics
 import tempfile
 import time
@@ -48,6 +47,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from admap.benchmarks.common import machine
+from admap.deploy.memory import PeakRSS
 from admap.deploy.strip import set_exportable
 from admap.modeling import kernels
 from admap.modeling.lidar.branch import LidarBranch
@@ -182,32 +183,6 @@ def init_weights(branch: LidarBranch, points: torch.Tensor, seed: int = 0) -> No
     branch.eval()
     for m in bns:
         m.momentum = 0.01
-
-
-class PeakRSS:
-    """Peak resident-memory growth (MiB) over a region: the kernel's high-water mark
-    (VmHWM) is reset through /proc/self/clear_refs on entry and read on exit; ``mib`` is
-    None where that is not possible."""
-
-    @staticmethod
-    def _status(field: str) -> int:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1]) * 1024
-        raise KeyError(field)
-
-    def __enter__(self):
-        try:
-            with open("/proc/self/clear_refs", "w") as f:
-                f.write("5")
-            self.base = self._status("VmRSS")
-        except OSError:
-            self.base = None
-        return self
-
-    def __exit__(self, *exc):
-        self.mib = None if self.base is None else (self._status("VmHWM") - self.base) / 2**20
 
 
 def measure(fns: dict, repeat: int) -> dict[str, dict]:
@@ -529,7 +504,8 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for all three")
-    ap.add_argument("--repeat", type=int, default=7, help="timed rounds after a warm-up, every backend once per round (best and median kept)")
+    ap.add_argument("--repeat", type=int, default=7,
+                    help="timed rounds after a warm-up, every backend once per round (best and median kept)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--clouds", default=",".join(CLOUDS),
                     help=f"comma-separated clouds out of {', '.join(CLOUDS)} (default: all)")
@@ -545,7 +521,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     street = synth_cloud(args.seed)
     out: dict = {"threads": args.threads, "repeat": args.repeat, "torch": torch.__version__,
-                 "cpu": platform.processor(), "clouds": {}}
+                 "machine": machine(), "clouds": {}}
     branch = LidarBranch(VOXELIZE, BACKBONE)
     init_weights(branch, torch.from_numpy(street))
     sessions = None

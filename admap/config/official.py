@@ -1,4 +1,4 @@
-"""Read the research code's Python config files without executing them.
+"""Read the research code's Python config files (ADMap and MapTRv2) without executing them.
 
 The published configs are plain module-level assignments of literals, names, arithmetic
 and ``dict(...)`` calls. :func:`parse_config_text` evaluates exactly that subset with
@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from admap.config.presets import AV2_CAMERAS, MAP_CLASSES, NUSCENES_CAMERAS, ADMapConfig, padded_size
-from admap.config.translate import head_kwargs
+from admap.config.translate import DECOUPLED_LAYER, head_kwargs, head_training_settings, lss_kwargs
 
 
 class UnsupportedConfigError(ValueError):
@@ -236,17 +236,32 @@ def _image_settings(env: dict, num_cams: int, overrides: dict) -> dict:
     return out
 
 
+_DETECTOR_HEADS = {"MapTR": ("MapTRHead",), "MapTRv2": ("MapTRv2Head",)}
+
+
+def _collects(pipeline: Any, key: str) -> bool:
+    """Whether a pipeline's ``CustomCollect3D`` keeps ``key`` (e.g. ``gt_depth``)."""
+    collect = _find_transform(pipeline, "CustomCollect3D")
+    return bool(collect) and key in (collect.get("keys") or ())
+
+
 def config_from_official(path_or_text: str | Path, name: str | None = None,
                          **overrides) -> ADMapConfig:
-    """Map an official ADMap/MapTR config file (path or text) onto :class:`ADMapConfig`.
+    """Map an official ADMap or MapTRv2 config file (path or text) onto :class:`ADMapConfig`.
 
-    ``overrides`` replace fields after mapping (e.g. ``image_size`` when the config has
-    no test pipeline).
+    ADMap: ``model.type='MapTR'`` with ADMap's ``MapTRHead`` (IIA decoder layers, FastPN
+    neck when ``use_fast_perception_neck``). MapTRv2: ``model.type='MapTRv2'`` with
+    ``MapTRv2Head`` (decoupled decoder layers, no neck). Both may carry one-to-many queries,
+    ``aux_seg`` heads and (MapTRv2) 3-D points. Depth supervision: ADMap's
+    ``model.use_depth_loss``; MapTRv2 computes the depth loss whenever the train pipeline
+    collects ``gt_depth``. ``overrides`` replace fields after mapping (e.g. ``image_size``
+    when the config has no test pipeline).
     """
     text, stem = _read(path_or_text)
     env = parse_config_text(text)
     model = _need(env, "model", "config")
-    _expect(model.get("type"), ("MapTR",), "model.type")
+    detector = model.get("type")
+    _expect(detector, tuple(_DETECTOR_HEADS), "model.type")
     modality = {"fusion": "fusion", "vision": "camera"}.get(model.get("modality", "vision"))
     if modality is None:
         raise UnsupportedConfigError(f"model.modality={model.get('modality')!r} is not supported "
@@ -264,27 +279,28 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
     _expect(neck.get("num_outs", 1), (1,), "model.img_neck.num_outs")
 
     head = _need(model, "pts_bbox_head", "model")
-    _expect(head.get("type"), ("MapTRHead",), "model.pts_bbox_head.type")
-    _expect(head.get("use_fast_perception_neck", False), (True,),
-            "model.pts_bbox_head.use_fast_perception_neck")
-    _expect(head.get("num_vec_one2many", 0), (0,), "model.pts_bbox_head.num_vec_one2many")
-    if (head.get("aux_seg") or {}).get("use_aux_seg", False):
-        raise UnsupportedConfigError("model.pts_bbox_head.aux_seg.use_aux_seg=True is not supported")
-    if (head.get("z_cfg") or {}).get("pred_z_flag", False):
-        raise UnsupportedConfigError("model.pts_bbox_head.z_cfg.pred_z_flag=True (3-D points) is not supported")
+    _expect(head.get("type"), _DETECTOR_HEADS[detector], "model.pts_bbox_head.type")
+    maptrv2 = detector == "MapTRv2"
+    use_mpn = False if maptrv2 else bool(head.get("use_fast_perception_neck", False))
     tr = _need(head, "transformer", "model.pts_bbox_head")
     _expect(tr.get("type"), ("MapTRPerceptionTransformer",), "transformer.type")
     embed = int(_need(tr, "embed_dims", "transformer"))
     enc = _need(tr, "encoder", "transformer")
     _expect(enc.get("type"), ("LSSTransform",), "transformer.encoder.type")
+    for key in ("pc_range", "voxel_size", "dbound", "in_channels", "out_channels"):
+        _need(enc, key, "transformer.encoder")
     dec = _need(tr, "decoder", "transformer")
     _expect(dec.get("type"), ("MapTRDecoder",), "transformer.decoder.type")
     _need(head, "num_vec_one2one", "model.pts_bbox_head")
-    _expect(_need(head, "neck", "model.pts_bbox_head").get("type"), ("FastPN",), "model.pts_bbox_head.neck.type")
+    if use_mpn:
+        _expect(_need(head, "neck", "model.pts_bbox_head").get("type"), ("FastPN",),
+                "model.pts_bbox_head.neck.type")
     _need(head, "bbox_coder", "model.pts_bbox_head")
     try:
         hk = head_kwargs(head)
-    except (ValueError, KeyError) as exc:
+        training = head_training_settings(head)
+        lss = lss_kwargs(enc)
+    except (ValueError, KeyError, TypeError) as exc:
         raise UnsupportedConfigError(f"model.pts_bbox_head: {exc}") from None
     fpn = hk["neck"]
     num_cams = int(tr.get("num_cams", 6))
@@ -295,32 +311,40 @@ def config_from_official(path_or_text: str | Path, name: str | None = None,
         map_classes = MAP_CLASSES[:num_classes] if num_classes <= 3 else \
             tuple(f"class_{i}" for i in range(num_classes))
 
-    def w(key, default):
-        v = head.get(key)
-        return float(v.get("loss_weight", default)) if isinstance(v, dict) else default
-
+    if maptrv2:
+        use_depth_loss = _collects(env.get("train_pipeline"), "gt_depth")
+    else:
+        use_depth_loss = bool(model.get("use_depth_loss", False))
+    if lss["in_channels"] != embed or lss["out_channels"] != embed:
+        raise UnsupportedConfigError("transformer.encoder in_channels / out_channels must equal embed_dims")
+    depthnet = lss["depthnet_cfg"]
     fields: dict[str, Any] = dict(
         name=name or stem, modality=modality, class_names=tuple(map_classes),
         resnet_depth=int(bb["depth"]), resnet_base_channels=int(bb.get("base_channels", 64)), embed_dims=embed,
-        feat_down_sample=int(enc.get("feat_down_sample", 32)),
-        pc_range=_tuplify([float(x) for x in _need(enc, "pc_range", "transformer.encoder")]),
-        lss_voxel_size=_tuplify([float(x) for x in _need(enc, "voxel_size", "transformer.encoder")]),
-        dbound=_tuplify([float(x) for x in _need(enc, "dbound", "transformer.encoder")]),
-        lss_downsample=int(enc.get("downsample", 1)),
-        bev_h=int(hk["bev_h"]), bev_w=int(hk["bev_w"]),
-        mpn_out_channels=_tuplify(fpn["out_channels"]), mpn_layer_nums=_tuplify(fpn["layer_nums"]),
-        mpn_layer_strides=_tuplify(fpn["layer_strides"]), mpn_test_mode=bool(fpn["test_mode"]),
+        feat_down_sample=int(lss["feat_down_sample"]),
+        pc_range=_tuplify([float(x) for x in lss["pc_range"]]),
+        lss_voxel_size=_tuplify([float(x) for x in lss["voxel_size"]]),
+        dbound=_tuplify([float(x) for x in lss["dbound"]]),
+        lss_downsample=int(lss["downsample"]),
+        depthnet_dcn=bool(depthnet["use_dcn"]), aspp_mid_channels=int(depthnet["aspp_mid_channels"]),
+        bev_h=int(hk["bev_h"]), bev_w=int(hk["bev_w"]), use_mpn=use_mpn,
+        decoder_layer="decoupled" if hk["layer_type"] == DECOUPLED_LAYER else "admap",
         num_heads=int(hk["num_heads"]), ffn_dims=int(hk["ffn_dims"]),
         num_decoder_layers=int(hk["num_layers"]), num_vec=int(hk["num_vec"]), num_pts=int(hk["num_pts"]),
+        num_vec_one2many=int(hk["num_vec_one2many"]), code_size=int(hk["code_size"]),
+        aux_bev_seg=bool(hk["aux_bev_seg"]), aux_pv_seg=bool(hk["aux_pv_seg"]),
+        seg_classes=int(hk["seg_classes"]), use_depth_loss=use_depth_loss,
+        loss_depth_weight=float(lss["loss_depth_weight"]),
         msda_points=int(hk["msda_points"]), dropout=float(hk["dropout"]),
         post_center_range=_tuplify([float(x) for x in hk["post_center_range"]]),
-        max_num=int(hk["max_num"]),
-        loss_cls_weight=w("loss_cls", 2.0), loss_pts_weight=w("loss_pts", 5.0),
-        loss_dir_weight=w("loss_dir", 0.005), loss_vddl_weight=w("loss_diff_pts", 1.0),
+        max_num=int(hk["max_num"]), **training,
     )
+    if fpn is not None:
+        fields.update(mpn_out_channels=_tuplify(fpn["out_channels"]), mpn_layer_nums=_tuplify(fpn["layer_nums"]),
+                      mpn_layer_strides=_tuplify(fpn["layer_strides"]), mpn_test_mode=bool(fpn["test_mode"]))
     if hk["embed_dims"] != embed:
         raise UnsupportedConfigError("the decoder's embed_dims must equal transformer.embed_dims")
-    if int(head.get("in_channels", embed)) != embed or int(fpn["in_channels"]) != embed:
+    if int(head.get("in_channels", embed)) != embed or (fpn is not None and int(fpn["in_channels"]) != embed):
         raise UnsupportedConfigError("pts_bbox_head.in_channels and neck.in_channels must equal embed_dims")
     if int(neck.get("out_channels", embed)) != embed:
         raise UnsupportedConfigError("img_neck.out_channels must equal transformer.embed_dims")

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -46,7 +46,7 @@ class MapElement:
 
     cls: str
     points: np.ndarray
-    score: Optional[float] = None
+    score: float | None = None
 
     def to_json(self) -> dict:
         out = {"class": self.cls, "points": np.asarray(self.points, dtype=float).round(4).tolist()}
@@ -55,7 +55,7 @@ class MapElement:
         return out
 
     @classmethod
-    def from_json(cls, obj: Mapping, where: str = "element") -> "MapElement":
+    def from_json(cls, obj: Mapping, where: str = "element") -> MapElement:
         if not isinstance(obj, Mapping) or "class" not in obj or "points" not in obj:
             raise FrameError(where, 'expected an object {"class": str, "points": [[x, y], ...]}')
         score = obj.get("score")
@@ -88,14 +88,14 @@ class SensorFrame:
     camera2ego: dict[str, np.ndarray]
     lidar2ego: np.ndarray
     points: np.ndarray
-    gt: Optional[list[MapElement]] = None
+    gt: list[MapElement] | None = None
     frame_id: str = ""
 
     @property
     def camera_names(self) -> tuple[str, ...]:
         return tuple(self.images)
 
-    def validate(self, required_cameras: Optional[Iterable[str]] = CAMERA_NAMES) -> "SensorFrame":
+    def validate(self, required_cameras: Iterable[str] | None = CAMERA_NAMES) -> SensorFrame:
         """Raise :class:`FrameError` on the first malformed field; return ``self`` when all is well."""
         validate_frame(self, required_cameras)
         return self
@@ -119,7 +119,7 @@ class SensorFrame:
         return out
 
     @classmethod
-    def load(cls, directory, required_cameras: Optional[Iterable[str]] = CAMERA_NAMES) -> "SensorFrame":
+    def load(cls, directory, required_cameras: Iterable[str] | None = CAMERA_NAMES) -> SensorFrame:
         """Read and validate a frame directory."""
         d = Path(directory)
         if not d.is_dir():
@@ -177,7 +177,8 @@ def check_points(value, where: str = "points") -> np.ndarray:
     """Lidar points as a C-contiguous float32 N x 5 array of finite numbers."""
     p = np.asarray(value)
     if p.ndim != 2 or p.shape[1] != POINT_DIMS:
-        raise FrameError(where, f"expected an N x {POINT_DIMS} array (x, y, z, intensity, time lag), got shape {p.shape}")
+        raise FrameError(where, f"expected an N x {POINT_DIMS} array (x, y, z, intensity, time lag), "
+                                f"got shape {p.shape}")
     if not np.issubdtype(p.dtype, np.number):
         raise FrameError(where, f"expected numbers, got dtype {p.dtype}")
     p = np.ascontiguousarray(p, dtype=np.float32)
@@ -195,7 +196,7 @@ def check_image(value, where: str) -> np.ndarray:
     return img
 
 
-def validate_frame(frame: SensorFrame, required_cameras: Optional[Iterable[str]] = CAMERA_NAMES) -> None:
+def validate_frame(frame: SensorFrame, required_cameras: Iterable[str] | None = CAMERA_NAMES) -> None:
     """Check every field of ``frame`` (in place: points become float32, matrices float64)."""
     names = set(frame.images)
     if not names:
@@ -307,7 +308,7 @@ def parse_calibration(obj) -> tuple[dict, dict, np.ndarray]:
     return intr, c2e, check_rigid(obj["lidar2ego"], "lidar2ego")
 
 
-def decode_frame(files: Mapping[str, bytes], required_cameras: Optional[Iterable[str]] = CAMERA_NAMES,
+def decode_frame(files: Mapping[str, bytes], required_cameras: Iterable[str] | None = CAMERA_NAMES,
                  default_id: str = "") -> SensorFrame:
     """Build and validate a frame from ``{file name: bytes}`` (directory layout of this module)."""
     for needed in (CALIBRATION_FILE, POINTS_FILE):

@@ -11,13 +11,12 @@ All functions are pure and only need numpy and OpenCV.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
+from admap.config.constants import IMAGENET_MEAN, IMAGENET_STD
 from admap.data.frame import CAMERA_NAMES, FrameError, SensorFrame
-
-from admap.config.constants import IMAGENET_MEAN, IMAGENET_STD, INPUT_NAMES
 
 DEFAULT_SCALE = 0.5
 SIZE_DIVISOR = 32
@@ -75,7 +74,7 @@ def intrinsics_4x4(k: np.ndarray) -> np.ndarray:
 
 
 def preprocess(frame: SensorFrame, camera_names: Sequence[str] = CAMERA_NAMES,
-               image_size: Optional[tuple[int, int]] = None, scale: float = DEFAULT_SCALE,
+               image_size: tuple[int, int] | None = None, scale: float = DEFAULT_SCALE,
                mean=IMAGENET_MEAN, std=IMAGENET_STD) -> dict[str, np.ndarray]:
     """Deploy inputs for one frame, float32 numpy arrays named as in :data:`INPUT_NAMES`.
 

@@ -28,7 +28,6 @@ import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -158,7 +157,7 @@ def offset_polyline(p: np.ndarray, d: float) -> np.ndarray:
     return p + d * np.stack([t[:, 1], -t[:, 0]], -1)
 
 
-def _clip_segment(a: np.ndarray, b: np.ndarray, box) -> Optional[tuple[float, float]]:
+def _clip_segment(a: np.ndarray, b: np.ndarray, box) -> tuple[float, float] | None:
     """Liang-Barsky: parameter range [t0, t1] of segment a->b inside the box, or None."""
     xmin, ymin, xmax, ymax = box
     d = b - a
@@ -197,7 +196,7 @@ def clip_polyline(p: np.ndarray, box=PC_RANGE, min_length: float = MIN_GT_LENGTH
     return [np.array(q) for q in parts if q is not None and polyline_length(np.array(q)) >= min_length]
 
 
-def clip_polygon(poly: np.ndarray, box=PC_RANGE) -> Optional[np.ndarray]:
+def clip_polygon(poly: np.ndarray, box=PC_RANGE) -> np.ndarray | None:
     """Sutherland-Hodgman clip of a polygon (open vertex ring) to an axis-aligned box."""
     xmin, ymin, xmax, ymax = box
     pts = [tuple(v) for v in poly]
@@ -444,7 +443,7 @@ def junction_scene(rng) -> Scene:
 LAYOUTS = ("straight", "curved", "junction")
 
 
-def sample_scene(rng, kind: Optional[str] = None) -> Scene:
+def sample_scene(rng, kind: str | None = None) -> Scene:
     kind = kind or str(rng.choice(LAYOUTS, p=[0.35, 0.3, 0.35]))
     if kind not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {kind!r}")
@@ -801,8 +800,8 @@ def simulate_lidar(scene: Scene, raster: GroundRaster, rig: Rig, rng, speed: flo
 
 # ----------------------------------------------------------------------------- frames
 
-def generate_frame(seed: int, index: int = 0, layout: Optional[str] = None,
-                   frame_id: Optional[str] = None) -> SensorFrame:
+def generate_frame(seed: int, index: int = 0, layout: str | None = None,
+                   frame_id: str | None = None) -> SensorFrame:
     """One complete synthetic frame with ground truth; identical for identical (seed, index)."""
     rng = np.random.default_rng([int(seed), int(index)])
     scene = sample_scene(rng, layout)
@@ -817,7 +816,7 @@ def generate_frame(seed: int, index: int = 0, layout: Optional[str] = None,
                        frame_id=frame_id or f"synth_{seed}_{index:04d}" + (f"_{layout}" if layout else ""))
 
 
-def write_frames(out: Path, seed: int, count: int, image_format: str = "jpg", layout: Optional[str] = None,
+def write_frames(out: Path, seed: int, count: int, image_format: str = "jpg", layout: str | None = None,
                  log=None) -> list[str]:
     """Write ``count`` frames under ``out/<frame_id>/`` and all GT to ``out/ground_truth.json``
     (the evaluation layout, so ``python -m admap.eval PRED out/ground_truth.json`` works)."""

@@ -18,18 +18,18 @@ class OutputError(RuntimeError):
 
 
 def decode_elements(outputs: Mapping, class_names: Sequence[str], max_num: int, num_pts: int,
-                    score_threshold: float = 0.0) -> list[MapElement]:
+                    score_threshold: float = 0.0, code_size: int = 2) -> list[MapElement]:
     """The elements with score >= ``score_threshold``, best first (stable on ties).
 
-    ``outputs`` holds ``scores`` (1, K), ``labels`` (1, K) and ``pts`` (1, K, P, 2) as numpy
-    arrays or tensors. Raises :class:`OutputError` on wrong shapes, non-finite values or
-    labels outside ``class_names``.
+    ``outputs`` holds ``scores`` (1, K), ``labels`` (1, K) and ``pts`` (1, K, P, D) as numpy
+    arrays or tensors, D = ``code_size`` (2: x, y; 3: x, y, z). Raises :class:`OutputError`
+    on wrong shapes, non-finite values or labels outside ``class_names``.
     """
     scores, labels, pts = (np.asarray(_numpy(outputs[k])) for k in ("scores", "labels", "pts"))
-    k, p = max_num, num_pts
-    if scores.shape != (1, k) or labels.shape != (1, k) or pts.shape != (1, k, p, 2):
+    k, p, d = max_num, num_pts, code_size
+    if scores.shape != (1, k) or labels.shape != (1, k) or pts.shape != (1, k, p, d):
         raise OutputError(f"model outputs have shapes scores {scores.shape}, labels {labels.shape}, "
-                          f"pts {pts.shape}; expected (1, {k}), (1, {k}), (1, {k}, {p}, 2)")
+                          f"pts {pts.shape}; expected (1, {k}), (1, {k}), (1, {k}, {p}, {d})")
     if not (np.isfinite(scores).all() and np.isfinite(pts).all()):
         raise OutputError("model produced NaN or inf scores / points")
     if k and (labels.min() < 0 or labels.max() >= len(class_names)):
@@ -42,7 +42,8 @@ def decode_elements(outputs: Mapping, class_names: Sequence[str], max_num: int, 
 
 def elements_for(cfg, outputs: Mapping, score_threshold: float = 0.0) -> list[MapElement]:
     """:func:`decode_elements` with the sizes and class names of config ``cfg``."""
-    return decode_elements(outputs, cfg.class_names, cfg.max_num, cfg.num_pts, score_threshold)
+    return decode_elements(outputs, cfg.class_names, cfg.max_num, cfg.num_pts, score_threshold,
+                           getattr(cfg, "code_size", 2))
 
 
 def element_json(element: MapElement, class_names: Sequence[str]) -> dict:

@@ -24,9 +24,9 @@ import torch
 
 import admap
 from admap.config.constants import MIN_DEPLOY_POINTS
+from admap.config.official import UnsupportedConfigError
 from admap.config.presets import PRESETS, ADMapConfig
 from admap.config.resolve import ConfigError, resolve_config
-from admap.config.official import UnsupportedConfigError
 from admap.deploy.frame_inputs import frame_inputs, resample_points
 from admap.deploy.memory import peak_rss_mb
 from admap.deploy.runtime import EagerBackend, OrtBackend, TorchScriptBackend, sha256_file

@@ -10,9 +10,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -37,7 +37,7 @@ class ModelDir:
     manifest: dict
 
     @classmethod
-    def open(cls, path: str | Path, verify: bool = True) -> "ModelDir":
+    def open(cls, path: str | Path, verify: bool = True) -> ModelDir:
         path = Path(path)
         mpath = path / MANIFEST
         if not path.is_dir():

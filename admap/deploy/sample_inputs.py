@@ -49,7 +49,8 @@ def lidar_points(cfg: ADMapConfig, num_points: int, seed: int = 0) -> torch.Tens
     n_in = num_points - n_dup - n_out
     r = torch.rand(n_in, generator=g) * 0.6 * max(x1 - x0, y1 - y0) + 1.0
     a = torch.rand(n_in, generator=g) * 2 * math.pi
-    xyz = torch.stack([r * torch.cos(a), r * torch.sin(a), torch.rand(n_in, generator=g) * (z1 - z0) * 0.5 + z0 + 2.5], 1)
+    z = torch.rand(n_in, generator=g) * (z1 - z0) * 0.5 + z0 + 2.5
+    xyz = torch.stack([r * torch.cos(a), r * torch.sin(a), z], 1)
     hot = torch.rand(3, 3, generator=g) * 4 - 2
     dup = hot[torch.randint(0, 3, (n_dup,), generator=g)] + torch.rand(n_dup, 3, generator=g) * 0.01
     far = (torch.rand(n_out, 3, generator=g) - 0.5) * torch.tensor([4 * (x1 - x0), 4 * (y1 - y0), 6 * (z1 - z0)])

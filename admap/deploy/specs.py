@@ -52,13 +52,14 @@ def input_specs(cfg: ADMapConfig) -> list[TensorSpec]:
 
 
 def output_specs(cfg: ADMapConfig) -> list[TensorSpec]:
-    k, q, p, c = cfg.max_num, cfg.num_vec, cfg.num_pts, cfg.num_classes
+    k, q, p, c, d = cfg.max_num, cfg.num_vec, cfg.num_pts, cfg.num_classes, cfg.code_size
+    xyz = "(x, y)" if d == 2 else "(x, y, z)"
     forms = {
         "scores": ((1, k), "float32", "sigmoid score of each decoded element, descending"),
         "labels": ((1, k), "int64", "class index into config.class_names"),
-        "pts": ((1, k, p, 2), "float32", "element polylines (x, y) in metres, lidar frame"),
+        "pts": ((1, k, p, d), "float32", f"element polylines {xyz} in metres, lidar frame"),
         "cls_logits": ((1, q, c), "float32", "raw classification logits of the final branch"),
-        "pts_norm": ((1, q, p, 2), "float32", "final-branch points normalised to [0, 1] over pc_range"),
+        "pts_norm": ((1, q, p, d), "float32", f"final-branch points {xyz} normalised to [0, 1] over pc_range"),
     }
     return [TensorSpec(name, *forms[name]) for name in OUTPUT_NAMES]
 

@@ -16,8 +16,8 @@ from collections import OrderedDict
 import torch
 from torch import nn
 
-from admap.modeling.checkpoint import DEAD_PREFIXES, LoadReport
 from admap.deploy.specs import input_specs, output_specs
+from admap.modeling.checkpoint import DEAD_PREFIXES, LoadReport
 from admap.modeling.model import ADMap
 
 NOT_BUILT = {
@@ -75,7 +75,7 @@ def strip_for_deploy(model: ADMap, report: LoadReport | None = None,
                         "reason": "classification of an intermediate layer (training only)",
                         "params": _params(head.cls_branches[j])})
         head.cls_branches[j] = nn.Identity()
-    groups: "OrderedDict[str, dict]" = OrderedDict()
+    groups: OrderedDict[str, dict] = OrderedDict()
     for key, reason in (report.unused.items() if report else ()):
         prefix = next((p for p in DEAD_PREFIXES if key.startswith(p)), key)
         g = groups.setdefault(prefix.rstrip("."), {"group": prefix.rstrip("."), "reason": reason,

@@ -14,16 +14,17 @@ def _read(path: Path, with_scores: bool, what: str):
     try:
         obj = json.loads(path.read_text())
     except OSError as e:
-        raise SystemExit(f"error: cannot read {what} file {path}: {e.strerror}")
+        raise SystemExit(f"error: cannot read {what} file {path}: {e.strerror}") from None
     except json.JSONDecodeError as e:
-        raise SystemExit(f"error: {what} file {path} is not valid JSON ({e})")
+        raise SystemExit(f"error: {what} file {path} is not valid JSON ({e})") from None
     return parse_frames(obj, with_scores=with_scores, where=f"{what}.frames")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m admap.eval",
                                  description="MapTR chamfer-distance AP (+ ACD, jitter) of predicted map elements.")
-    ap.add_argument("pred", type=Path, help='predictions {"frames": [{"id", "elements": [{"class", "score", "points"}]}]}')
+    ap.add_argument("pred", type=Path,
+                    help='predictions {"frames": [{"id", "elements": [{"class", "score", "points"}]}]}')
     ap.add_argument("gt", type=Path, help="ground truth, same layout without scores")
     ap.add_argument("--json", type=Path, help="write the full report as JSON here")
     ap.add_argument("--thresholds", type=float, nargs="+", default=list(THRESHOLDS))

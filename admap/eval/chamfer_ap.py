@@ -37,8 +37,8 @@ Extras (not in the reference protocol):
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -310,7 +310,7 @@ def _class_frame(preds: Sequence[MapElement], gts: Sequence[MapElement], cls: st
         raw_gts=[np.asarray(e.points, dtype=np.float64) for e in g])
 
 
-def _mean(values) -> Optional[float]:
+def _mean(values) -> float | None:
     values = list(values)
     return float(np.mean(values)) if values else None
 

@@ -8,14 +8,14 @@ load the state_dict strictly and return the outputs named in ``meta['outputs']``
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
-RUNNERS: dict[str, Callable[["Fixture"], dict[str, np.ndarray]]] = {}
+RUNNERS: dict[str, Callable[[Fixture], dict[str, np.ndarray]]] = {}
 
 # Outputs whose float32 rounding noise is larger than their fixture's tolerance, and the
 # bound checked instead. In e2e_fusion_small the camera BEV sums many frustum features
@@ -64,7 +64,7 @@ class Fixture:
     golden_root: Path = field(default=None)
 
     @classmethod
-    def load(cls, path: str | Path) -> "Fixture":
+    def load(cls, path: str | Path) -> Fixture:
         path = Path(path)
         meta_path = path / "meta.json"
         if not meta_path.exists():

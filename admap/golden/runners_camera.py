@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from admap.modeling.camera.depthnet import DepthNet
 from admap.golden import Fixture, FixtureError, load_strict, register
+from admap.modeling.camera.depthnet import DepthNet
 from admap.modeling.camera.lss import LSSTransform
 
 

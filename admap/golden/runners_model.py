@@ -13,9 +13,9 @@ def _c16(name: str, t: torch.Tensor) -> dict[str, np.ndarray]:
 
 @register("MapTR")
 def run_maptr(fx: Fixture) -> dict[str, np.ndarray]:
+    from admap.config.official import config_from_official
     from admap.modeling.checkpoint import load_checkpoint
     from admap.modeling.model import ADMap
-    from admap.config.official import config_from_official
 
     cfg_file = fx.path / "config.py"
     if not cfg_file.exists():

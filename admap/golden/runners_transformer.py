@@ -11,13 +11,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from admap.modeling.checkpoint import DEAD_HEAD_PREFIXES
-from admap.modeling.transformer.coder import MapTRNMSFreeCoder
 from admap.config.translate import DECOUPLED_LAYER, decoder_kwargs, fastpn_kwargs, head_kwargs
+from admap.golden import Fixture, FixtureError, align_topk, load_strict, register
+from admap.modeling.checkpoint import DEAD_HEAD_PREFIXES
+from admap.modeling.fuser import ConvFuser
+from admap.modeling.transformer.coder import MapTRNMSFreeCoder
 from admap.modeling.transformer.decoder import MapTRDecoder
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, as_spatial_shapes
-from admap.modeling.fuser import ConvFuser
-from admap.golden import Fixture, FixtureError, align_topk, load_strict, register
 from admap.modeling.transformer.head import MapTRHead, reg_branch
 from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
 from admap.modeling.transformer.neck import FastPN

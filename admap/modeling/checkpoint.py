@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 # Official key prefixes (relative to ``pts_bbox_head.``) that are built by the research
-# code but never influence its outputs, with the reason. The model does not build them.
+# code (ADMap's MapTRHead and MapTRv2Head alike) but never influence its outputs, with the
+# reason. The model does not build them.
 DEAD_HEAD_PREFIXES: dict[str, str] = {
     "positional_encoding.": "learned BEV positional encoding; the LSS path and decoder never read it",
     "code_weights": "bbox loss weights (training only; bbox loss weight is 0)",
@@ -23,9 +24,11 @@ DEAD_HEAD_PREFIXES: dict[str, str] = {
     "transformer.cams_embeds": "feeds format_feats, whose outputs the decoder ignores",
     "transformer.can_bus_mlp.": "CAN-bus MLP of the BEVFormer encoder; unused with the LSS encoder",
     "transformer.compress_layer.": "built but never called by the official forward",
-    "backbone.": "head SECOND backbone; built but never called when use_fast_perception_neck=True",
-    "loss_seg.": "auxiliary BEV segmentation loss buffer (aux_seg disabled)",
-    "loss_pv_seg.": "auxiliary perspective segmentation loss buffer (aux_seg disabled)",
+    "backbone.": "head SECOND backbone; built but never called by the official forward",
+    # SimpleLoss = BCEWithLogitsLoss(pos_weight): built whether or not aux_seg is on; its
+    # pos_weight is a constant of the training loss (config seg_pos_weight / pv_seg_pos_weight)
+    "loss_seg.": "BEV segmentation loss pos_weight buffer (training constant, config seg_pos_weight)",
+    "loss_pv_seg.": "PV segmentation loss pos_weight buffer (training constant, config pv_seg_pos_weight)",
 }
 DEAD_PREFIXES: dict[str, str] = {f"pts_bbox_head.{k}": v for k, v in DEAD_HEAD_PREFIXES.items()}
 

@@ -1,7 +1,7 @@
 """Camera/lidar BEV fusion, the official ``ConvFuser``: cat -> conv3x3 (no bias) -> BN -> ReLU."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

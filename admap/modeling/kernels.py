@@ -106,7 +106,7 @@ def workspace(like: Tensor, numel: int) -> Tensor:
     return buf[:numel]
 
 
-_PACKED: "weakref.WeakKeyDictionary[nn.Module, tuple]" = weakref.WeakKeyDictionary()
+_PACKED: weakref.WeakKeyDictionary[nn.Module, tuple] = weakref.WeakKeyDictionary()
 
 
 def packed_weights(owner: nn.Module, weight: Tensor, scale: Tensor | None) -> dict:
@@ -121,7 +121,7 @@ def packed_weights(owner: nn.Module, weight: Tensor, scale: Tensor | None) -> di
     return cache[1]
 
 
-def planned_matmul(features: Tensor, plan: "TapPlan", weight: Tensor, bias: Tensor | None = None,
+def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor | None = None,
                    residual: Tensor | None = None, relu: bool = False,
                    packed: dict | None = None) -> Tensor:
     """``relu(gather_matmul(...) + bias + residual)`` over a ``TapPlan``, for eager inference

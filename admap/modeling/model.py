@@ -1,13 +1,18 @@
-"""The ADMap detector: camera branch, lidar branch, fuser, MPN, decoders, head.
+"""The ADMap / MapTRv2 detector: camera branch, lidar branch, fuser, MPN, decoders, head.
 
-Module paths mirror the official detector (``img_backbone``, ``img_neck``,
+Module paths mirror the official detectors (``img_backbone``, ``img_neck``,
 ``lidar_modal_extractor``, ``pts_bbox_head`` with ``transformer.encoder`` = LSS and
-``transformer.fuser``) so official state_dicts load without renaming.
+``transformer.fuser``) so official state_dicts load without renaming. The config picks the
+family: ADMap (IIA decoder layers, MPN) or MapTRv2 (decoupled decoder layers, no MPN, the
+decoder attends to the fused BEV), each optionally with one-to-many queries, auxiliary
+segmentation heads, depth supervision and 3-D points.
 
 Two forwards:
-- :meth:`ADMap.forward_deploy` computes only the final branch (what is exported);
+- :meth:`ADMap.forward_deploy` computes only the final branch as the official inference
+  does (what is exported; no auxiliary head runs);
 - :meth:`ADMap.forward_full` runs the official training/eval structure (all MPN maps,
-  all decoder stacks, every layer's predictions) and returns intermediates too.
+  all decoder stacks, every layer's predictions, one-to-many queries, auxiliary heads) and
+  returns intermediates too (camera features, depth softmax, BEV maps).
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from admap.config.presets import ADMapConfig, get_config
+from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
 from admap.modeling.camera.fpn import FPN
 from admap.modeling.fuser import ConvFuser
 from admap.modeling.transformer.head import MapTRHead
@@ -51,7 +57,10 @@ class ADMap(nn.Module):
         encoder = LSSTransform(in_channels=cfg.embed_dims, out_channels=cfg.embed_dims,
                                feat_down_sample=cfg.feat_down_sample, pc_range=list(cfg.pc_range),
                                voxel_size=list(cfg.lss_voxel_size), dbound=list(cfg.dbound),
-                               downsample=cfg.lss_downsample, exportable=exportable)
+                               downsample=cfg.lss_downsample, loss_depth_weight=cfg.loss_depth_weight,
+                               depthnet_cfg=dict(use_dcn=cfg.depthnet_dcn,
+                                                 aspp_mid_channels=cfg.aspp_mid_channels),
+                               exportable=exportable)
         fuser = None
         if cfg.fusion:
             from admap.modeling.lidar.branch import LidarBranch
@@ -68,16 +77,21 @@ class ADMap(nn.Module):
                 exportable=exportable)
             fuser = ConvFuser(in_channels=[cfg.embed_dims, cfg.lidar_bev_channels],
                               out_channels=cfg.embed_dims)
+        neck = None
+        if cfg.use_mpn:
+            neck = dict(in_channels=cfg.embed_dims, out_channels=list(cfg.mpn_out_channels),
+                        layer_nums=list(cfg.mpn_layer_nums), layer_strides=list(cfg.mpn_layer_strides),
+                        test_mode=cfg.mpn_test_mode)
         self.pts_bbox_head = MapTRHead(
             embed_dims=cfg.embed_dims, num_heads=cfg.num_heads, ffn_dims=cfg.ffn_dims,
             num_layers=cfg.num_decoder_layers, num_decoders=cfg.num_decoders, num_vec=cfg.num_vec,
             num_pts=cfg.num_pts, num_classes=cfg.num_classes, bev_h=cfg.bev_h, bev_w=cfg.bev_w,
-            neck=dict(in_channels=cfg.embed_dims, out_channels=list(cfg.mpn_out_channels),
-                      layer_nums=list(cfg.mpn_layer_nums), layer_strides=list(cfg.mpn_layer_strides),
-                      test_mode=cfg.mpn_test_mode),
-            msda_points=cfg.msda_points, dropout=cfg.dropout, pc_range=list(cfg.pc_range),
+            neck=neck, msda_points=cfg.msda_points, dropout=cfg.dropout, pc_range=list(cfg.pc_range),
             post_center_range=list(cfg.post_center_range), max_num=cfg.max_num,
-            encoder=encoder, fuser=fuser)
+            encoder=encoder, fuser=fuser,
+            layer_type=DECOUPLED_LAYER if cfg.decoder_layer == "decoupled" else ADMAP_LAYER,
+            num_vec_one2many=cfg.num_vec_one2many, code_size=cfg.code_size,
+            aux_bev_seg=cfg.aux_bev_seg, aux_pv_seg=cfg.aux_pv_seg, seg_classes=cfg.seg_classes)
 
     # -- shared stages ---------------------------------------------------------------
     def image_features(self, img: torch.Tensor) -> torch.Tensor:
@@ -126,10 +140,19 @@ class ADMap(nn.Module):
 
     def forward_full(self, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego,
                      points=None) -> dict[str, torch.Tensor]:
-        """Official structure: every MPN map and decoder stack, every layer's predictions."""
+        """Official training structure: every MPN map and decoder stack, every layer's
+        predictions, all instance queries.
+
+        Keys: the head's (:meth:`MapTRHead.forward`: ``all_cls_scores``, ``all_pts_preds``,
+        ``all_bbox_preds`` of the one-to-one queries, ``bev_embed``, and when configured
+        ``one2many_outs``, ``seg``, ``pv_seg``), the intermediates of :meth:`bev`
+        (``img_feats``, ``depth`` = the DepthNet softmax (B, N, D, fh, fw) the depth loss
+        reads, ``cam_bev``, ``lidar_bev``, ``fused_bev``) and ``final_cls_logits`` /
+        ``final_pts_norm``, the one-to-one predictions official inference decodes.
+        """
         bev, inter = self.bev(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points,
                               return_intermediates=True)
-        out = self.pts_bbox_head(bev)
+        out = self.pts_bbox_head(bev, img_feats=inter["img_feats"])
         out.update(inter)
         s = self.cfg.final_decoder_index
         out["final_cls_logits"] = out["all_cls_scores"][s, -1]

@@ -11,8 +11,8 @@ and supervises it with the closest one. Here each GT element is
    to the range,
 3. expanded to its orderings: an open polyline gives 2 (forward, reversed); a closed one
    gives ``2 * (num_pts - 1)``: ordering k < P - 1 starts at distinct resampled point k and
-   runs forward, ordering P - 1 + k starts at the same point and runs backward. Rows beyond an element's count are padding (``perm_valid``
-   False).
+   runs forward, ordering P - 1 + k starts at the same point and runs backward. Rows beyond an
+   element's count are padding (``perm_valid`` False).
 
 Differences from the research code (ADMap ``gt_shift_pts_pattern='v2'``): v2 starts a
 polygon at each of its *original* vertices, in the original direction only, resamples each
@@ -22,8 +22,8 @@ the brief asks for.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -87,7 +87,7 @@ class MapTargets:
     def num_gt(self) -> int:
         return int(self.labels.shape[0])
 
-    def to(self, device) -> "MapTargets":
+    def to(self, device) -> MapTargets:
         return MapTargets(*(t.to(device) for t in (self.labels, self.points, self.perms,
                                                    self.perm_valid, self.closed)))
 

@@ -11,8 +11,9 @@ clipping at 35, batch size 1 (the lidar branch takes one sample).
 
 Data: a fixed pool of synthetic training frames (``--train-frames``, seed ``--data-seed``)
 and held-out frames from another seed (``--eval-seed``) for the periodic chamfer-AP
-evaluation. Rendering costs ~0.3-1 s a frame, so each frame is prepared once: deploy inputs
-(:func:`admap.deploy.frame_inputs`) with the lidar points reduced to those the hard voxelizer
+evaluation. Rendering a frame is slow next to a training step, so each frame is prepared
+once: deploy inputs (:func:`admap.deploy.frame_inputs`) with the lidar points reduced to
+those the hard voxelizer
 keeps (exactly the same voxels, so the same model outputs) plus its targets, cached on disk
 (``--cache-dir``) and in memory. ``--augment`` adds photometric jitter per camera and random
 lidar point dropout / intensity jitter. ``--init CKPT`` continues from a checkpoint (a new
@@ -26,9 +27,9 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -76,7 +77,7 @@ def _cache_key(cfg: ADMapConfig) -> str:
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _prepare_arrays(cfg: ADMapConfig, seed: int, index: int, layout: Optional[str]) -> dict[str, np.ndarray]:
+def _prepare_arrays(cfg: ADMapConfig, seed: int, index: int, layout: str | None) -> dict[str, np.ndarray]:
     from admap.data.synthetic import generate_frame
     from admap.deploy.frame_inputs import frame_inputs
 
@@ -102,8 +103,8 @@ def _sample_from_arrays(arrays: dict, cfg: ADMapConfig) -> Sample:
     return Sample(str(arrays["frame_id"]), inputs, build_targets(gt, cfg.class_names, cfg.pc_range, cfg.num_pts), gt)
 
 
-def load_samples(cfg: ADMapConfig, seed: int, indices: Sequence[int], cache_dir: Optional[Path] = DEFAULT_CACHE,
-                 layout: Optional[str] = None, progress: bool = True, desc: str = "frames") -> list[Sample]:
+def load_samples(cfg: ADMapConfig, seed: int, indices: Sequence[int], cache_dir: Path | None = DEFAULT_CACHE,
+                 layout: str | None = None, progress: bool = True, desc: str = "frames") -> list[Sample]:
     """Prepared synthetic frames ``(seed, index)``, read from / written to ``cache_dir``."""
     from tqdm import tqdm
 
@@ -232,7 +233,7 @@ class TrainConfig:
     lr: float = 6e-4
     weight_decay: float = 0.01
     backbone_lr_mult: float = 0.1
-    warmup: Optional[int] = None
+    warmup: int | None = None
     grad_clip: float = 35.0
     seed: int = 0
     vddl_mode: str = "paper"
@@ -245,8 +246,8 @@ class TrainConfig:
 
 
 def train(model, train_samples: Sequence[Sample], tc: TrainConfig, eval_samples: Sequence[Sample] = (),
-          out: Optional[Path] = None, progress: bool = True, log: Optional[Callable[[dict], None]] = None,
-          extra: Optional[dict] = None, stop_when: Optional[Callable[[dict], bool]] = None) -> list[dict]:
+          out: Path | None = None, progress: bool = True, log: Callable[[dict], None] | None = None,
+          extra: dict | None = None, stop_when: Callable[[dict], bool] | None = None) -> list[dict]:
     """Run ``tc.steps`` optimisation steps on frames drawn at random from ``train_samples``.
 
     Evaluates every ``tc.eval_every`` steps and at the end (on ``eval_samples``; without them
@@ -304,7 +305,8 @@ def train(model, train_samples: Sequence[Sample], tc: TrainConfig, eval_samples:
                             cls=f"{running['loss_cls']:.2f}", vddl=f"{running['loss_vddl']:.2f}",
                             gn=f"{float(gnorm):.1f}")
         if log and (step % 50 == 0 or step == tc.steps):
-            log({"step": step, "lr": tc.lr * f, "grad_norm": float(gnorm), **{k: round(v, 5) for k, v in running.items()}})
+            log({"step": step, "lr": tc.lr * f, "grad_norm": float(gnorm),
+                 **{k: round(v, 5) for k, v in running.items()}})
         if (tc.eval_every and step % tc.eval_every == 0) or step == tc.steps:
             do_eval(step)
             if stop_when is not None and stop_when(history[-1]):

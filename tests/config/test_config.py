@@ -64,8 +64,11 @@ def test_config_code_is_never_executed(tmp_path):
 
 @pytest.mark.parametrize("old,new,field", [
     ("depth=50", "depth=77", "img_backbone.depth"),
-    ("num_vec_one2many = 0", "num_vec_one2many = 50", "num_vec_one2many"),
-    ("use_aux_seg=False", "use_aux_seg=True", "aux_seg"),
+    # one-to-many queries and aux seg are supported now (test_maptrv2_configs.py); what
+    # stays unsupported about them: a negative query count, aux seg without a head
+    ("num_vec_one2many = 0", "num_vec_one2many = -3", "num_vec_one2many"),
+    ("use_aux_seg=False, bev_seg=True, pv_seg=True", "use_aux_seg=True, bev_seg=False, pv_seg=False",
+     "aux_seg"),
     ("num_levels=1)", "num_levels=4)", "num_levels"),
     ("type='FastPN'", "type='SECONDFPN'", "neck.type"),
     ("block_type='basicblock'", "block_type='conv_module'", "block_type"),

@@ -3,9 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from admap.data import CAMERA_NAMES, FrameError, INPUT_NAMES, lidar2img, preprocess
+from admap.data import CAMERA_NAMES, INPUT_NAMES, FrameError, lidar2img, preprocess
 from admap.data.preprocess import IMAGENET_MEAN, IMAGENET_STD, resize_matrix
-
 from tests.data.test_frame import small_frame
 
 
@@ -36,7 +35,8 @@ def test_names_shapes_dtypes(inputs, frame):
     assert inputs["lidar2ego"].shape == (1, 4, 4)
     assert inputs["points"].shape == (1000, 5)
     assert all(v.dtype == np.float32 for v in inputs.values())
-    assert np.allclose(inputs["camera_intrinsics"][0, 0], np.pad(frame.intrinsics["CAM_FRONT"], (0, 1)) + np.diag([0, 0, 0, 1]))
+    k4 = np.pad(frame.intrinsics["CAM_FRONT"], (0, 1)) + np.diag([0, 0, 0, 1])
+    assert np.allclose(inputs["camera_intrinsics"][0, 0], k4)
     assert np.array_equal(inputs["img_aug_matrix"][0, 3], np.diag([0.5, 0.5, 1, 1]).astype(np.float32))
     assert np.allclose(inputs["lidar2ego"][0], frame.lidar2ego)
 

@@ -12,12 +12,11 @@ import pytest
 import torch
 
 from admap import build_model
-from admap.deploy.strip import DeployModule, strip_for_deploy
-from admap.deploy.sample_inputs import lidar_points, sample_inputs
 from admap.deploy.export import ExportError, check_parity
 from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
+from admap.deploy.sample_inputs import lidar_points, sample_inputs
+from admap.deploy.strip import DeployModule, strip_for_deploy
 from admap.deploy.triton import check_triton_entry, model_config_pb2
-
 from tests import REPO
 
 

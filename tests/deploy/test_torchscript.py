@@ -17,7 +17,6 @@ from admap import build_model
 from admap.deploy.runtime import EagerBackend
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.strip import DeployModule, strip_for_deploy
-
 from tests import REPO
 
 TRACE_POINTS = 3000

@@ -10,7 +10,6 @@ import torch
 from torch import nn
 
 from admap.modeling.transformer.attention import MultiheadAttention
-
 from tests.modeling.transformer.test_head import tiny_head
 
 TOL = 1e-4

@@ -83,7 +83,8 @@ def test_leading_zero_version_dir_is_ignored(tmp_path):
 def test_garbled_pbtxt(tmp_path):
     d = _entry(tmp_path, "tiny_fusion")
     text = (d / "config.pbtxt").read_text()
-    (d / "config.pbtxt").write_text(text.replace("max_batch_size: 0", "max_batch_size 0 }{").replace("input [", "inptu ["))
+    garbled = text.replace("max_batch_size: 0", "max_batch_size 0 }{").replace("input [", "inptu [")
+    (d / "config.pbtxt").write_text(garbled)
     problems = check_triton_entry(d)
     assert len(problems) == 1 and "config.pbtxt" in problems[0] and "parse" in problems[0]
 

@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from admap.data import FrameError, MapElement
-from admap.eval import (HAVE_SHAPELY, average_precision, buffer_pairs, chamfer_distance, evaluate,
-                        match_frame, parse_frames, resample_polyline)
+from admap.eval import (HAVE_SHAPELY, average_precision, buffer_pairs, chamfer_distance, evaluate, match_frame,
+                        parse_frames, resample_polyline)
 from admap.eval.__main__ import main as eval_main
 from admap.eval.chamfer_ap import _sample_pred, chamfer_pairs
 

@@ -6,8 +6,8 @@ import pytest
 from PIL import Image
 
 from admap.data import CAMERA_NAMES, MapElement
-from admap.viz import CLASS_COLORS, densify, main as viz_main, project_polyline, render
-
+from admap.viz import CLASS_COLORS, densify, project_polyline, render
+from admap.viz import main as viz_main
 from tests.data.test_frame import small_frame
 
 

@@ -2,7 +2,6 @@
 import pytest
 
 from admap.golden import run_fixture
-
 from tests.conftest import GOLDEN
 
 FIXTURES = sorted(p.name for p in GOLDEN.iterdir() if (p / "meta.json").exists()) if GOLDEN.exists() else []

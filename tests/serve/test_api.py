@@ -54,6 +54,7 @@ def test_openapi_describes_the_frame(fusion_server, fusion_model):
     params = {p["name"]: p for p in op["parameters"]}
     assert "score_threshold" in params and "0.3" in params["score_threshold"]["description"]
     assert {"400", "413", "415", "422", "503"} <= set(op["responses"])
+    assert "security" not in op and "401" not in op["responses"], "no ADMAP_API_TOKEN: no auth in the contract"
     schemas = spec["components"]["schemas"]
     assert "class" in schemas["Element"]["properties"] and "timing_ms" in schemas["PredictResponse"]["properties"]
     assert httpx.get(fusion_server.url + "/docs").status_code == 200
@@ -134,6 +135,8 @@ def test_bearer_token(camera_server, frames):
     assert bad_and_unauthorised.status_code == 401
     assert httpx.get(camera_server.url + "/healthz").status_code == 200
     assert httpx.get(camera_server.url + "/v1/model").json()["request"]["auth"] == "bearer"
+    op = httpx.get(camera_server.url + "/openapi.json").json()["paths"]["/predict"]["post"]
+    assert op["security"] == [{"HTTPBearer": []}] and "401" in op["responses"]
     ok = post(camera_server.url, parts_of(frames[0]), {"score_threshold": 0},
               headers={"Authorization": f"Bearer {API_TOKEN}"})
     assert ok.status_code == 200, ok.text

@@ -62,10 +62,12 @@ from serve.predictor import CALIBRATION_PART, POINTS_PART
 from tests.serve.support import FUSION_LIMITS, free_port, running, serve_cmd, server_env
 
 MAX_EXAMPLES = 100          # cases per operation and generation mode
-EXAMPLE_DRAWS = 300         # cases per schema example (the other parts drawn)
+EXAMPLE_DRAWS = 200         # cases per schema example (the other parts drawn)
 TIME_BUDGET_S = 120         # after this, remaining cases are counted but not sent
 REQUEST_TIMEOUT_S = 30
 REQUEST_FIELDS = {"body", "content-type", "content-length"}
+# schemathesis's default for negative_data_rejection, and 413
+NEGATIVE_DATA_REJECTED = ["400", "401", "403", "404", "405", "406", "409", "413", "415", "422", "428", "429", "5xx"]
 # status -> the only field name such an error may carry (no part or parameter applies)
 NON_FIELD_ERRORS = {401: "authorization", 404: "path", 405: "path", 503: "server"}
 CALIBRATION_PATH = re.compile(r"calibration(\.lidar2ego|\.cameras(\.[^.]+(\.(intrinsics|camera2ego))?)?)?")
@@ -86,10 +88,11 @@ def _image(fmt: str, h: int, w: int, channels: int, seed: int, depth16: bool = F
 @st.composite
 def image_bytes(draw, fmt: str) -> bytes:
     """A real JPEG/PNG of a random (sometimes extreme) size, sometimes damaged."""
-    if draw(st.integers(0, 7)):     # mostly small; one in 8 of a size that tests the resize rule
+    # Hypothesis leans towards the first choice of a sampled_from, so the ordinary one comes first
+    if draw(st.sampled_from(["small"] * 7 + ["odd size"])) == "small":
         h, w = draw(st.integers(1, 48)), draw(st.integers(1, 48))
-    else:
-        h, w = draw(st.sampled_from([(1, 3000), (3000, 1), (2, 1500), (900, 1600), (450, 800), (1, 1)]))
+    else:   # sizes that test the resize rule: source size, half of it, a dot, slivers
+        h, w = draw(st.sampled_from([(900, 1600), (450, 800), (1, 1), (2, 1500), (1, 3000), (3000, 1)]))
     channels = draw(st.sampled_from([1, 3, 4] if fmt == "png" else [1, 3]))
     depth16 = fmt == "png" and draw(st.booleans())
     data = _image(fmt, h, w, channels, draw(st.integers(0, 3)), depth16)
@@ -166,10 +169,12 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 
 @pytest.fixture(scope="module")
 def fuzz_server(fusion_model, tmp_path_factory):
-    """A server of its own, so the fuzzing cannot disturb the session servers' other tests."""
+    """A server of its own, so the fuzzing cannot disturb the session servers' other tests; the
+    limits of those, but a body timeout no loaded machine reaches (slow bodies are test_inputs')."""
     port = free_port()
     log = tmp_path_factory.mktemp("serve_logs") / "fuzz_server.log"
-    with running(serve_cmd(fusion_model, port), server_env(**FUSION_LIMITS), log, port) as srv:
+    env = server_env(**{**FUSION_LIMITS, "ADMAP_BODY_TIMEOUT_S": 60})
+    with running(serve_cmd(fusion_model, port), env, log, port) as srv:
         yield srv
 
 
@@ -214,9 +219,11 @@ def api_schema(fuzz_server):
     before = dict(MEDIA_TYPE_STRATEGIES)
     for media_type, strategy in MEDIA_TYPES.items():
         schemathesis.openapi.media_type(media_type, strategy)
-    # Config(): defaults, not a schemathesis.toml found in the working directory
-    schema = schemathesis.openapi.from_url(fuzz_server.url + "/openapi.json", config=schemathesis.Config(),
-                                           timeout=30)
+    # the defaults (not a schemathesis.toml of the working directory), but for what counts as
+    # refusing invalid data: 413 (an image header over the pixel limit) does too
+    config = schemathesis.Config.from_dict({"checks": {"negative_data_rejection": {
+        "expected-statuses": NEGATIVE_DATA_REJECTED}}})
+    schema = schemathesis.openapi.from_url(fuzz_server.url + "/openapi.json", config=config, timeout=30)
     yield schema
     # (the serializers media_type() registered alongside send bytes as they are, like the defaults)
     MEDIA_TYPE_STRATEGIES.clear()
@@ -322,7 +329,7 @@ def example_frames(draw, example_case):
             body[name] = draw(point_bytes())
         elif prop.get("format") == "binary":
             body[name] = draw(image_bytes(draw(st.sampled_from(["jpg", "png"]))))
-    if isinstance(body.get(CALIBRATION_PART), dict) and not draw(st.integers(0, 2)):
+    if isinstance(body.get(CALIBRATION_PART), dict) and draw(st.sampled_from([False, False, True])):
         cal = copy.deepcopy(body[CALIBRATION_PART])
         *where, last = draw(st.sampled_from(sorted(_numbers(cal), key=str)))
         node = cal

@@ -5,17 +5,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from admap.training.losses import (
-    BEV_SEG_POS_WEIGHT,
-    BEV_SEG_WEIGHT,
-    DEPTH_LOSS_WEIGHT,
-    PV_SEG_POS_WEIGHT,
-    PV_SEG_WEIGHT,
-    bev_seg_loss,
-    depth_loss,
-    pv_seg_loss,
-    seg_loss,
-)
+from admap.training.losses import (BEV_SEG_POS_WEIGHT, BEV_SEG_WEIGHT, DEPTH_LOSS_WEIGHT, PV_SEG_POS_WEIGHT,
+                                   PV_SEG_WEIGHT, bev_seg_loss, depth_loss, pv_seg_loss, seg_loss)
 
 
 def test_official_constants():

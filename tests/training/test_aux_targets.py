@@ -15,17 +15,8 @@ from admap.data.frame import MapElement
 from admap.data.preprocess import lidar2img, resized_size
 from admap.data.synthetic import generate_frame
 from admap.deploy.frame_inputs import camera_scale, frame_inputs
-from admap.training.aux_targets import (
-    bev_pixels,
-    bev_seg_mask,
-    depth_bins,
-    depth_map,
-    depth_targets,
-    num_depth_bins,
-    pv_seg_mask,
-    repeat_targets,
-    resample_line,
-)
+from admap.training.aux_targets import (bev_pixels, bev_seg_mask, depth_bins, depth_map, depth_targets, num_depth_bins,
+                                        pv_seg_mask, repeat_targets, resample_line)
 from admap.training.matching import hungarian_match
 from admap.training.targets import build_targets
 

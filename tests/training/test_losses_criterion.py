@@ -11,10 +11,10 @@ from admap.training.targets import build_targets
 CFG = get_config("tiny_camera")
 
 
-def fake_outputs(seed=0, s=3, l=2, q=6):
+def fake_outputs(seed=0, s=3, layers=2, q=6):
     g = torch.Generator().manual_seed(seed)
-    cls = torch.randn((s, l, 1, q, 3), generator=g).requires_grad_()
-    pts = torch.rand((s, l, 1, q, 20, 2), generator=g).requires_grad_()
+    cls = torch.randn((s, layers, 1, q, 3), generator=g).requires_grad_()
+    pts = torch.rand((s, layers, 1, q, 20, 2), generator=g).requires_grad_()
     return {"all_cls_scores": cls, "all_pts_preds": pts}
 
 

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from admap.modeling.checkpoint import load_model
 from admap.config.presets import get_config, padded_size
 from admap.data import MapElement
+from admap.modeling.checkpoint import load_model
+from admap.modeling.lidar.voxelize import hard_voxelize
 from admap.modeling.model import build_model
 from admap.training.train import (TrainConfig, augment_inputs, load_samples, lr_factor, main, param_groups,
-                         predict_elements, resolve_config, train, voxel_kept_points)
-from admap.modeling.lidar.voxelize import hard_voxelize
+                                  predict_elements, train, voxel_kept_points)
+
 
 @pytest.fixture(autouse=True)
 def one_thread():
@@ -112,17 +113,6 @@ def test_training_steps_lower_the_loss_and_save(frame_sample, tmp_path):
         assert torch.equal(loaded.state_dict()[k], v)
     elements = predict_elements(loaded, s.inputs)
     assert len(elements) == SMALL.max_num and all(isinstance(e, MapElement) for e in elements)
-
-
-def test_resolve_config(tmp_path):
-    assert resolve_config("tiny_fusion") == get_config("tiny_fusion")
-    demo = resolve_config("demo_fusion")
-    assert demo.fusion and demo.num_vec >= 20
-    path = tmp_path / "c.json"
-    path.write_text(json.dumps(SMALL.to_dict()))
-    assert resolve_config(str(path)) == SMALL
-    with pytest.raises(KeyError):
-        resolve_config("no_such_config")
 
 
 def test_cli_trains_and_evaluates(tmp_path, capsys):

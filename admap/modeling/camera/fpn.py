@@ -6,7 +6,7 @@ level (C5) and ``num_outs=1``, i.e. a 1x1 lateral conv followed by a 3x3 output 
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F

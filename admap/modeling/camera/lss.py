@@ -105,8 +105,11 @@ class LSSTransform(nn.Module):
     ``bev_pooled`` (B, C*nz, ny, nx) (z-major channels, official (0, 1, 3, 2) layout).
 
     ``exportable`` picks the formulation of the BEV sum (see the module docstring).
-    ``loss_depth_weight`` and ``grid_config`` are accepted for config compatibility and
-    unused (there is no depth loss here); ``depthnet_cfg`` goes to ``DepthNet``.
+    ``depthnet_cfg`` goes to ``DepthNet`` (``use_dcn``, ``aspp_mid_channels``: ADMap's
+    variant is the default, MapTRv2's is ``use_dcn=False, aspp_mid_channels=96``).
+    ``loss_depth_weight`` and ``grid_config`` are accepted for config compatibility and not
+    kept: the depth loss is the training code's (weight: config ``loss_depth_weight``), on
+    ``forward``'s ``depth`` softmax.
     """
 
     def __init__(self, in_channels: int, out_channels: int, feat_down_sample: int,
@@ -125,7 +128,8 @@ class LSSTransform(nn.Module):
         self.dx = nn.Parameter(dx, requires_grad=False)
         self.bx = nn.Parameter(bx, requires_grad=False)
         self.nx = nn.Parameter(nx, requires_grad=False)
-        self.grid = tuple(int(v) for v in nx.tolist())
+        # from the config values, not ``nx``: the model can then be built on the meta device
+        self.grid = tuple(int((pc_range[i + 3] - pc_range[i]) / voxel_size[i]) for i in range(3))
         self.D = int((self.dbound[1] - self.dbound[0]) / self.dbound[2])
         n_bins = torch.arange(*self.dbound).numel()
         if n_bins != self.D:

@@ -7,7 +7,7 @@ they only change training behaviour (frozen parameters, BN kept in eval mode).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -164,7 +164,7 @@ class ResNet(nn.Module):
             for p in m.parameters():
                 p.requires_grad_(False)
 
-    def train(self, mode: bool = True) -> "ResNet":
+    def train(self, mode: bool = True) -> ResNet:
         super().train(mode)
         self._freeze_stages()
         if mode and self.norm_eval:

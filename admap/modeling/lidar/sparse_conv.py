@@ -42,7 +42,7 @@ Weights keep the layout of the spconv copy vendored by mmdet3d: (k0, k1, k2, Cin
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -85,7 +85,7 @@ class SparseTensor:
         self.batch_size = int(batch_size)
         self.cache = {} if cache is None else cache
 
-    def replace_feature(self, features: Tensor) -> "SparseTensor":
+    def replace_feature(self, features: Tensor) -> SparseTensor:
         return SparseTensor(features, self.coords, self.spatial_shape, self.batch_size,
                             self.cache)
 

@@ -19,12 +19,13 @@ input sites are sorted first (eager only).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from admap.modeling.lidar.sparse_conv import SparseConv3d, SparseConvNd, SparseModule, SparseTensor, SubMConv3d, linear_index
+from admap.modeling.lidar.sparse_conv import (SparseConv3d, SparseConvNd, SparseModule, SparseTensor, SubMConv3d,
+                                              linear_index)
 
 _CONVS = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d}
 

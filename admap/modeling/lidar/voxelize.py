@@ -31,7 +31,7 @@ Two formulations of the same rules, chosen by the caller (``exportable``, which
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

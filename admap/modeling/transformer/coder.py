@@ -1,8 +1,9 @@
 """NMS-free map decoding (MapTR's ``MapTRNMSFreeCoder``) with static output shapes.
 
 Per sample: sigmoid of the (Q, C) logits, top-``max_num`` over the flattened Q * C scores,
-label = index % C, query = index // C, points denormalised to metres over ``pc_range``,
-boxes = point min/max (xyxy, metres). The official code then drops rows whose box leaves
+label = index % C, query = index // C, points denormalised to metres over ``pc_range``
+((x, y), or (x, y, z) for 3-D points: z over ``pc_range[2]..pc_range[5]``, as the official
+``denormalize_3d_pts``), boxes = min/max of the points' (x, y) (xyxy, metres). The official code then drops rows whose box leaves
 ``post_center_range``; here every row is kept and ``valid`` says which ones the official
 code would return (``to_list`` applies it).
 """
@@ -15,9 +16,11 @@ from torch import Tensor, nn
 
 
 def pts_to_cxcywh(pts: Tensor) -> Tensor:
-    """(..., P, 2) points -> (..., 4) cxcywh of their min/max box (the head's ``transform_box``)."""
-    lo = pts.amin(dim=-2)
-    hi = pts.amax(dim=-2)
+    """(..., P, D) points -> (..., 4) cxcywh of the min/max box of their (x, y) (the head's
+    ``transform_box``; a z coordinate does not enter the box)."""
+    xy = pts[..., :2]
+    lo = xy.amin(dim=-2)
+    hi = xy.amax(dim=-2)
     return torch.cat([(lo + hi) / 2, hi - lo], dim=-1)
 
 
@@ -39,17 +42,21 @@ class MapTRNMSFreeCoder(nn.Module):
         self.num_classes = num_classes
 
     def denormalize_pts(self, pts: Tensor) -> Tensor:
-        x0, y0, _, x1, y1, _ = self.pc_range
-        return torch.stack([pts[..., 0] * (x1 - x0) + x0, pts[..., 1] * (y1 - y0) + y0], dim=-1)
+        """Normalised (..., 2) or (..., 3) points -> metres (z over pc_range[2]..pc_range[5])."""
+        x0, y0, z0, x1, y1, z1 = self.pc_range
+        coords = [pts[..., 0] * (x1 - x0) + x0, pts[..., 1] * (y1 - y0) + y0]
+        if pts.shape[-1] == 3:
+            coords.append(pts[..., 2] * (z1 - z0) + z0)
+        return torch.stack(coords, dim=-1)
 
     def denormalize_bbox(self, cxcywh: Tensor) -> Tensor:
         """Normalised cxcywh -> xyxy metres (the official ``denormalize_2d_bbox``)."""
         return self.denormalize_pts(cxcywh_to_xyxy(cxcywh).unflatten(-1, (2, 2))).flatten(-2)
 
     def decode(self, cls_logits: Tensor, pts_norm: Tensor) -> dict[str, Tensor]:
-        """cls_logits (B, Q, C), pts_norm (B, Q, P, 2) in [0, 1] -> dict of (B, K, ...) tensors.
+        """cls_logits (B, Q, C), pts_norm (B, Q, P, D) in [0, 1] -> dict of (B, K, ...) tensors.
 
-        Keys: ``scores`` (B, K), ``labels`` (B, K) int64, ``pts`` (B, K, P, 2) metres,
+        Keys: ``scores`` (B, K), ``labels`` (B, K) int64, ``pts`` (B, K, P, D) metres,
         ``bboxes`` (B, K, 4) xyxy metres, ``valid`` (B, K) bool; K = ``max_num``.
         """
         scores, index = cls_logits.sigmoid().flatten(1).topk(self.max_num, dim=1)

@@ -9,17 +9,15 @@ The stack can instead hold MapTRv2's ``DecoupledDetrTransformerDecoderLayer``
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
 
+from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
 from admap.modeling.transformer.attention import MultiheadAttention
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, SpatialShapes
 from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
-
-
-from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:

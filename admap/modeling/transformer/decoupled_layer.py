@@ -30,7 +30,6 @@ from admap.modeling.transformer.decoder import FFN, _default
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, SpatialShapes
 
 
-
 def one2many_attn_mask(num_vec_one2one: int, num_vec_one2many: int,
                        device: torch.device | None = None) -> Tensor:
     """(N, N) bool, N = one2one + one2many, True = blocked: each group sees only itself."""

@@ -8,7 +8,7 @@ graph is static and exports to ONNX (GridSample, opset >= 16).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F

@@ -8,7 +8,7 @@ feeds its own decoder stack, and official inference decodes the last one.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

@@ -13,17 +13,17 @@ MPN side branches and 1.0 for the compressed map's stack (the one inference deco
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
-from admap.training.matching import MatchResult, hungarian_match
-from admap.training.targets import MapTargets, denormalize_points
 from admap.training.losses.focal import sigmoid_focal_loss
 from admap.training.losses.points import direction_cosine_loss, points_l1_loss
 from admap.training.losses.vddl import VDDL_MODES, vddl_loss
+from admap.training.matching import MatchResult, hungarian_match
+from admap.training.targets import MapTargets, denormalize_points
 
 COMPONENTS = ("cls", "pts", "dir", "vddl")
 
@@ -74,7 +74,7 @@ class MapCriterion(nn.Module):
         self.alpha, self.gamma = alpha, gamma
 
     @classmethod
-    def from_config(cls, cfg, vddl_mode: str = "paper", **kwargs) -> "MapCriterion":
+    def from_config(cls, cfg, vddl_mode: str = "paper", **kwargs) -> MapCriterion:
         return cls(cfg.pc_range, cfg.num_classes,
                    (cfg.loss_cls_weight, cfg.loss_pts_weight, cfg.loss_dir_weight, cfg.loss_vddl_weight),
                    vddl_mode=vddl_mode, **kwargs)
@@ -141,8 +141,8 @@ class MapCriterion(nn.Module):
         parts = {k: cls_all.new_zeros(()) for k in COMPONENTS}
         last = None
         for s in range(s_count):
-            for l in range(l_count):
-                comp = self.layer_loss(cls_all[s, l], pts_all[s, l], targets)
+            for layer in range(l_count):
+                comp = self.layer_loss(cls_all[s, layer], pts_all[s, layer], targets)
                 for k in COMPONENTS:
                     parts[k] = parts[k] + sw[s] * self.weights[k] * comp[k]
                 last = comp
