@@ -23,7 +23,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--max-queue", type=int, help="frames admitted at once, 503 beyond (ADMAP_MAX_QUEUE, default 8)")
     ap.add_argument("--max-body-bytes", type=int, help="request body limit (ADMAP_MAX_BODY_BYTES, default 64 MiB)")
     ap.add_argument("--max-points", type=int, help="lidar point limit (ADMAP_MAX_POINTS, default 2000000)")
-    ap.add_argument("--score-threshold", type=float, help="default score threshold (ADMAP_SCORE_THRESHOLD, default 0.3)")
+    ap.add_argument("--score-threshold", type=float,
+                    help="default score threshold (ADMAP_SCORE_THRESHOLD, default 0.3)")
     ap.add_argument("--log-level", help="critical|error|warning|info|debug (ADMAP_LOG_LEVEL, default info)")
     return ap.parse_args(argv)
 

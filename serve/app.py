@@ -12,14 +12,12 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import json
 import logging
 import math
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from typing import Optional
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
@@ -30,7 +28,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from admap.deploy.runtime import ModelDirError
 
 from . import __version__
-from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError, invalid
+from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError
 from .multipart import drain_unread, read_multipart
 from .predictor import CALIBRATION_PART, MAX_CALIBRATION_BYTES, POINTS_PART, Predictor
 from .schemas import ErrorResponse, Health, ModelSummary, PredictResponse, Readiness
@@ -165,33 +163,6 @@ def predict_openapi(p: Predictor) -> dict:
                                 "encoding": encoding}}}}
 
 
-def check_calibration_numbers(data: bytes) -> None:
-    """422 for an integer in a calibration matrix that no float64 can hold (``10**400``): JSON
-    allows it, ``json.loads`` reads it, and numpy would raise OverflowError on it (a 500).
-    ``1e400`` parses to inf and is refused as non-finite further on; malformed JSON is left to
-    the decoder, which names it."""
-    try:
-        obj = json.loads(data)
-    except (RecursionError, ValueError):
-        return
-    if not isinstance(obj, dict):
-        return
-    matrices = [("calibration.lidar2ego", obj.get("lidar2ego"))]
-    cams = obj.get("cameras")
-    for name, cam in (cams.items() if isinstance(cams, dict) else ()):
-        if isinstance(cam, dict):
-            matrices += [(f"calibration.cameras.{name}.{key}", cam.get(key)) for key in ("intrinsics", "camera2ego")]
-    for fld, value in matrices:
-        stack = [value]
-        while stack:
-            node = stack.pop()
-            if isinstance(node, list):
-                stack.extend(node)
-            elif isinstance(node, int) and not isinstance(node, bool) and abs(node) > sys.float_info.max:
-                raise invalid(fld, f"an integer of {len(str(abs(node)))} digits is beyond the float64 range",
-                              "a matrix of finite numbers (at most ~1.8e308)")
-
-
 def _error_response(exc: ApiError) -> JSONResponse:
     return JSONResponse(exc.body(), status_code=exc.status, headers=exc.headers)
 
@@ -241,7 +212,8 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
                                         f"{exc.detail}", "GET /healthz, /readyz, /v1/model; POST /predict",
                                         headers=dict(exc.headers or {})))
 
-    async def require_token(creds: Optional[HTTPAuthorizationCredentials] = Depends(bearer)) -> None:
+    # (a Depends default, not Annotated: annotations are strings here and bearer is local)
+    async def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:  # noqa: B008
         token = settings.api_token
         if token is None:
             return
@@ -251,7 +223,6 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
                            "header Authorization: Bearer <ADMAP_API_TOKEN>", headers={"WWW-Authenticate": "Bearer"})
 
     def prepare(files: dict, dims: dict):
-        check_calibration_numbers(files["calibration.json"])
         return predictor.prepare(files, dims)
 
     @app.get("/healthz", summary="Liveness: the process answers", response_model=Health)
@@ -276,16 +247,18 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
               description=frame_format_doc(predictor),
               # the bearer scheme is in the schema only when a token is enforced
               dependencies=[Depends(require_token)] if settings.api_token is not None else [])
-    async def predict(request: Request, score_threshold: Optional[float] = Query(
+    async def predict(request: Request, score_threshold: float | None = Query(
             None, ge=0.0, le=1.0, allow_inf_nan=False,
-            description=f"keep elements with score >= this (default {settings.score_threshold}, ADMAP_SCORE_THRESHOLD)")):
+            description=f"keep elements with score >= this (default {settings.score_threshold}, "
+                        "ADMAP_SCORE_THRESHOLD)")):
         t0 = time.perf_counter()
         if not state.ready:
             raise ApiError(503, "not_ready", "server", "the model is not ready", "retry later",
                            headers={"Retry-After": str(settings.retry_after_s)})
         if state.in_flight >= settings.max_queue:
             raise ApiError(503, "overloaded", "server", f"{state.in_flight} frames in flight, queue is full",
-                           f"retry after {settings.retry_after_s} s", headers={"Retry-After": str(settings.retry_after_s)})
+                           f"retry after {settings.retry_after_s} s",
+                           headers={"Retry-After": str(settings.retry_after_s)})
         thr = settings.score_threshold if score_threshold is None else float(score_threshold)
         state.in_flight += 1
         try:
@@ -324,7 +297,7 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
     return app
 
 
-def create_app(settings: Optional[Settings] = None) -> FastAPI:
+def create_app(settings: Settings | None = None) -> FastAPI:
     """App factory (``uvicorn serve.app:create_app --factory``): settings from ``ADMAP_*``
     unless given; prints one line and exits 2 when the model cannot be served."""
     _configure_logging(settings.log_level if settings else None)
@@ -336,7 +309,7 @@ def create_app(settings: Optional[Settings] = None) -> FastAPI:
         raise SystemExit(2) from None
 
 
-def _configure_logging(level: Optional[str]) -> None:
+def _configure_logging(level: str | None) -> None:
     import os
 
     logger = logging.getLogger("serve")

@@ -21,7 +21,6 @@ import urllib.parse
 import urllib.request
 import uuid
 from pathlib import Path
-from typing import Optional
 
 IMAGE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png"}
 
@@ -62,7 +61,7 @@ def encode_multipart(parts) -> tuple[bytes, str]:
     return b"".join(chunks), f"multipart/form-data; boundary={boundary}"
 
 
-def predict(url: str, parts, token: Optional[str] = None, score_threshold: Optional[float] = None,
+def predict(url: str, parts, token: str | None = None, score_threshold: float | None = None,
             timeout: float = 120.0) -> tuple[int, dict]:
     """POST the parts to ``url``/predict; ``(HTTP status, JSON body)``."""
     body, ctype = encode_multipart(parts)

@@ -6,7 +6,6 @@ one (``calibration.cameras.CAM_FRONT.intrinsics``), a query parameter, or the re
 """
 from __future__ import annotations
 
-from typing import Optional
 
 CALIBRATION_FORMAT = ('JSON {"cameras": {NAME: {"intrinsics": 3x3 pinhole K (fx, fy > 0, last row [0, 0, 1]), '
                       '"camera2ego": 4x4 rigid transform}}, "lidar2ego": 4x4 rigid transform}, one entry '
@@ -18,8 +17,8 @@ IMAGE_FORMAT = "a JPEG or PNG image (8-bit, any resolution)"
 class ApiError(Exception):
     """An error answer: HTTP status, machine-readable code, the offending field, what was expected."""
 
-    def __init__(self, status: int, code: str, field: str, message: str, expected: Optional[str] = None,
-                 headers: Optional[dict] = None):
+    def __init__(self, status: int, code: str, field: str, message: str, expected: str | None = None,
+                 headers: dict | None = None):
         super().__init__(f"{field}: {message}")
         self.status, self.code, self.field = status, code, field
         self.message, self.expected, self.headers = message, expected, headers or {}
@@ -31,13 +30,13 @@ class ApiError(Exception):
         return {"error": err}
 
 
-def invalid(field: str, message: str, expected: Optional[str] = None, camera_names=()) -> ApiError:
+def invalid(field: str, message: str, expected: str | None = None, camera_names=()) -> ApiError:
     """422: the request is well-formed but a field's content is not acceptable."""
     return ApiError(422, "invalid_field", field, message,
                     expected if expected is not None else expected_for(field, camera_names))
 
 
-def expected_for(field: str, camera_names=()) -> Optional[str]:
+def expected_for(field: str, camera_names=()) -> str | None:
     """The documented form of a field, from its name."""
     if field.startswith("calibration"):
         return CALIBRATION_FORMAT

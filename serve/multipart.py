@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Optional
+from collections.abc import Mapping
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -26,8 +26,8 @@ BODY_READ = "admap.body_read"
 @dataclass
 class Part:
     name: str
-    filename: Optional[str]
-    content_type: Optional[str]
+    filename: str | None
+    content_type: str | None
     data: bytearray = field(default_factory=bytearray)
     complete: bool = False
 
@@ -47,14 +47,14 @@ def _text(b: bytes) -> str:
 
 class _Collector:
     def __init__(self, max_parts: int, part_limits: Mapping[str, tuple[int, str]], default_part_limit: int,
-                 allowed: Optional[tuple[str, ...]] = None):
+                 allowed: tuple[str, ...] | None = None):
         self.parts: dict[str, Part] = {}
         self.allowed = allowed
         self.max_parts, self.part_limits, self.default_part_limit = max_parts, part_limits, default_part_limit
         self._headers: dict[bytes, bytes] = {}
         self._hname = b""
         self._hvalue = b""
-        self._part: Optional[Part] = None
+        self._part: Part | None = None
         self._limit, self._limit_text = default_part_limit, f"at most {default_part_limit} bytes"
 
     def on_part_begin(self):
@@ -109,7 +109,7 @@ class _Collector:
                                                "on_part_end")}
 
 
-def multipart_boundary(content_type: Optional[str], expected: str) -> bytes:
+def multipart_boundary(content_type: str | None, expected: str) -> bytes:
     """The boundary of a ``multipart/form-data`` Content-Type; 415/400 otherwise."""
     if not content_type:
         raise ApiError(415, "unsupported_media_type", "content-type", "no Content-Type header", expected)
@@ -152,7 +152,7 @@ async def drain_unread(request: Request, budget: int, timeout_s: float) -> None:
 
 async def read_multipart(request: Request, *, max_body: int, timeout_s: float, max_parts: int,
                          part_limits: Mapping[str, tuple[int, str]], expected: str,
-                         allowed: Optional[tuple[str, ...]] = None) -> dict[str, Part]:
+                         allowed: tuple[str, ...] | None = None) -> dict[str, Part]:
     """All parts of the request body by name (only ``allowed`` names, if given); raises
     :class:`ApiError` (400/408/413/415/422)."""
     boundary = multipart_boundary(request.headers.get("content-type"), expected)
@@ -196,7 +196,8 @@ async def read_multipart(request: Request, *, max_body: int, timeout_s: float, m
         raise ApiError(408, "body_timeout", "body", f"the request body did not arrive within {timeout_s:g} s",
                        "the whole body within ADMAP_BODY_TIMEOUT_S seconds") from None
     except ClientDisconnect:
-        raise ApiError(400, "client_disconnected", "body", "the client went away before sending the whole body") from None
+        raise ApiError(400, "client_disconnected", "body",
+                       "the client went away before sending the whole body") from None
     except FormParserError as exc:
         raise ApiError(400, "malformed_body", "body", f"malformed multipart body ({exc})", expected) from None
     if not collector.parts:

@@ -12,7 +12,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Mapping, Optional
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -49,7 +49,7 @@ class Prepared:
     inputs: dict
     timing_ms: dict
     warnings: list = field(default_factory=list)
-    num_points: Optional[int] = None
+    num_points: int | None = None
 
 
 class Predictor:
@@ -91,9 +91,9 @@ class Predictor:
             raise ModelDirError(f"{self.model_dir.path}: cannot load {m.get(key, {}).get('file')} with "
                                 f"backend {settings.backend!r} ({type(exc).__name__}: {first[:300]})") from None
         if sorted(self.backend.input_names) != sorted(wanted):
-            raise ModelDirError(f"{self.model_dir.path}: the {settings.backend} graph takes {self.backend.input_names}, "
-                                f"the manifest says {wanted}")
-        self.warm_ms: Optional[float] = None
+            raise ModelDirError(f"{self.model_dir.path}: the {settings.backend} graph takes "
+                                f"{self.backend.input_names}, the manifest says {wanted}")
+        self.warm_ms: float | None = None
 
     # ------------------------------------------------------------------ request side
 
@@ -152,11 +152,12 @@ class Predictor:
                                f"part 'points' has Content-Type {pts.content_type!r}", "application/octet-stream")
             if len(pts.data) // POINT_BYTES > s.max_points:
                 raise ApiError(413, "too_many_points", POINTS_PART,
-                               f"{len(pts.data) // POINT_BYTES} points", f"at most {s.max_points} points (ADMAP_MAX_POINTS)")
+                               f"{len(pts.data) // POINT_BYTES} points",
+                               f"at most {s.max_points} points (ADMAP_MAX_POINTS)")
             files["points.bin"] = bytes(pts.data)
         return files, dims
 
-    def prepare(self, files: Mapping[str, bytes], dims: Optional[Mapping[str, tuple[int, int]]] = None) -> Prepared:
+    def prepare(self, files: Mapping[str, bytes], dims: Mapping[str, tuple[int, int]] | None = None) -> Prepared:
         """Decode and validate the frame, then build the deploy inputs (runs in a worker thread)."""
         t0 = time.perf_counter()
         try:

@@ -1,7 +1,7 @@
 """Response shapes, for the OpenAPI schema and the docs (the app writes the JSON itself)."""
 from __future__ import annotations
 
-from typing import Any, Literal, Optional
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -33,7 +33,7 @@ class PredictResponse(BaseModel):
     elements: list[Element] = Field(description="best score first")
     coordinate_frame: str = Field("lidar")
     units: str = Field("m")
-    num_points: Optional[int] = Field(None, description="lidar points received (fusion models)")
+    num_points: int | None = Field(None, description="lidar points received (fusion models)")
     warnings: list[str] = Field(default_factory=list)
     timing_ms: Timing
 
@@ -44,7 +44,7 @@ class ErrorDetail(BaseModel):
                                    "(calibration.cameras.CAM_FRONT.intrinsics), a query parameter or "
                                    "body / content-type / authorization / server")
     message: str
-    expected: Optional[str] = Field(None, description="what the field should be")
+    expected: str | None = Field(None, description="what the field should be")
 
 
 class ErrorResponse(BaseModel):

@@ -8,7 +8,7 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from typing import Mapping, Optional
+from collections.abc import Mapping
 
 BACKENDS = ("ort", "ts")
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
@@ -26,7 +26,7 @@ class Settings:
     backend: str = "ort"
     host: str = "127.0.0.1"
     port: int = 8000
-    threads: Optional[int] = None
+    threads: int | None = None
     workers: int = 2
     max_queue: int = 8
     retry_after_s: int = 1
@@ -35,10 +35,10 @@ class Settings:
     max_image_pixels: int = 4096 * 4096
     body_timeout_s: float = 60.0
     score_threshold: float = 0.3
-    api_token: Optional[str] = None
+    api_token: str | None = None
     log_level: str = "info"
 
-    def check(self) -> "Settings":
+    def check(self) -> Settings:
         if not self.model_dir:
             raise SettingsError("no model directory: pass --model DIR or set ADMAP_MODEL_DIR")
         if self.backend not in BACKENDS:
@@ -55,12 +55,13 @@ class Settings:
         if not (math.isfinite(self.score_threshold) and 0.0 <= self.score_threshold <= 1.0):
             raise SettingsError(f"ADMAP_SCORE_THRESHOLD must be in [0, 1], got {self.score_threshold}")
         if self.log_level.lower() not in LOG_LEVELS:
-            raise SettingsError(f"ADMAP_LOG_LEVEL / --log-level must be one of {list(LOG_LEVELS)}, got {self.log_level!r}")
+            raise SettingsError(f"ADMAP_LOG_LEVEL / --log-level must be one of {list(LOG_LEVELS)}, "
+                                f"got {self.log_level!r}")
         if self.api_token is not None and not self.api_token.strip():
             raise SettingsError("ADMAP_API_TOKEN is set but empty; unset it to disable authentication")
         return self
 
-    def replace(self, **changes) -> "Settings":
+    def replace(self, **changes) -> Settings:
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 

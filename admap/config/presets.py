@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from admap.config.constants import AV2_CAMERAS, IMAGENET_MEAN, IMAGENET_STD, MAP_CLASSES, NUSCENES_CAMERAS
 
@@ -223,14 +223,14 @@ class ADMapConfig:
         """``"maptrv2"`` (decoupled decoder layers) or ``"admap"`` (IIA layers)."""
         return "maptrv2" if self.decoder_layer == "decoupled" else "admap"
 
-    def replace(self, **changes) -> "ADMapConfig":
+    def replace(self, **changes) -> ADMapConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ADMapConfig":
+    def from_dict(cls, d: dict) -> ADMapConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -329,7 +329,7 @@ PRESETS: dict[str, ADMapConfig] = {
 }
 
 
-def get_config(name_or_config: "str | ADMapConfig | dict") -> ADMapConfig:
+def get_config(name_or_config: str | ADMapConfig | dict) -> ADMapConfig:
     """A preset by name, a config dict, or a config as is (files: :func:`admap.config.resolve_config`)."""
     if isinstance(name_or_config, ADMapConfig):
         return name_or_config

@@ -139,12 +139,29 @@ def rigid_inverse(t: np.ndarray) -> np.ndarray:
     return out
 
 
+def _numbers_only(value) -> bool:
+    """Whether nested lists / tuples hold only real numbers (no strings, booleans, None)."""
+    stack = [value]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, (list, tuple)):
+            stack.extend(node)
+        elif isinstance(node, bool) or not isinstance(node, (int, float, np.integer, np.floating)):
+            return False
+    return True
+
+
 def _matrix(value, where: str, shape: tuple[int, int]) -> np.ndarray:
     what = f"a {shape[0]}x{shape[1]} matrix of finite numbers"
+    if isinstance(value, np.ndarray):
+        if not (np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.floating)):
+            raise FrameError(where, f"expected {what}, got dtype {value.dtype}")
+    elif not _numbers_only(value):
+        raise FrameError(where, f"expected {what} (JSON numbers, not strings, booleans or null)")
     try:
         m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(where, f"expected {what}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise FrameError(where, f"expected {what} (at most ~1.8e308 in magnitude)") from None
     if m.shape != shape:
         raise FrameError(where, f"expected {what}, got shape {m.shape}")
     if not np.isfinite(m).all():

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 import torch
@@ -86,7 +86,7 @@ def extract_state_dict(ckpt: Mapping) -> dict[str, torch.Tensor]:
     return out
 
 
-def checkpoint_config_text(ckpt: Mapping) -> "str | dict | None":
+def checkpoint_config_text(ckpt: Mapping) -> str | dict | None:
     """The config embedded in a checkpoint: admap config dict or official config text."""
     if ckpt.get("format") == ADMAP_FORMAT:
         return ckpt.get("config")

@@ -169,7 +169,7 @@ class ADMap(nn.Module):
         return self.forward_deploy(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
 
 
-def build_model(name_or_config: "str | ADMapConfig | dict" = "nuscenes_fusion", seed: int | None = None,
+def build_model(name_or_config: str | ADMapConfig | dict = "nuscenes_fusion", seed: int | None = None,
                 exportable: bool = False) -> ADMap:
     """Build the model for a preset name, an :class:`ADMapConfig` or a config dict.
 

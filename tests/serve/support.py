@@ -51,7 +51,7 @@ class Server:
         self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
                                      preexec_fn=_die_with_parent)
 
-    def wait_ready(self, timeout: float = START_TIMEOUT_S) -> "Server":
+    def wait_ready(self, timeout: float = START_TIMEOUT_S) -> Server:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -115,7 +115,8 @@ def parts_of(files: dict, drop=(), replace=None, extra=()) -> list:
         name = {"calibration": "calibration", "points": "points"}.get(stem, stem)
         if fname == "gt.json" or name in drop:
             continue
-        ctype = {"jpg": "image/jpeg", "png": "image/png", "json": "application/json"}.get(ext, "application/octet-stream")
+        ctype = {"jpg": "image/jpeg", "png": "image/png", "json": "application/json"}.get(
+            ext, "application/octet-stream")
         if name in replace:
             value = replace[name]
             if value is None:

@@ -71,7 +71,8 @@ def test_predict_matches_the_model_run_directly(fusion_server, fusion_model, fra
     assert body["model_id"] == manifest["model_id"] and body["coordinate_frame"] == "lidar" and body["units"] == "m"
     assert body["num_points"] == len(frames[4]["points.bin"]) // 20 and body["warnings"] == []
     scores = [e["score"] for e in body["elements"]]
-    assert scores == sorted(scores, reverse=True) and body["num_elements"] == len(scores) == manifest["config"]["max_num"]
+    assert scores == sorted(scores, reverse=True)
+    assert body["num_elements"] == len(scores) == manifest["config"]["max_num"]
     assert all(len(e["points"]) == manifest["config"]["num_pts"] and len(e["points"][0]) == 2 for e in body["elements"])
     t = body["timing_ms"]
     assert set(t) == {"receive", "decode", "preprocess", "queue", "inference", "postprocess", "total"}
@@ -110,7 +111,8 @@ def test_client_cli(fusion_server, frame_dir, tmp_path):
     assert lines[0].startswith(f"# {body['model_id']}: {body['num_elements']} elements")
     assert len(lines) == 1 + body["num_elements"]
     first = body["elements"][0]
-    assert lines[1].split()[0] == first["class"] and float(lines[1].split()[1]) == pytest.approx(first["score"], abs=1e-3)
+    assert lines[1].split()[0] == first["class"]
+    assert float(lines[1].split()[1]) == pytest.approx(first["score"], abs=1e-3)
     assert f"{first['points'][0][0]:8.3f}" in lines[1] and f"{first['points'][-1][1]:8.3f}" in lines[1]
 
 

@@ -70,17 +70,18 @@ CASES = {
     "json_body": (lambda f: {"content": b"{}", "headers": {"content-type": "application/json"}},
                   415, "content-type", "unsupported_media_type"),
     "no_content_type": (lambda f: {"content": b"abc"}, 415, "content-type", "unsupported_media_type"),
-    "multipart_without_boundary": (lambda f: {"content": b"--x\r\n", "headers": {"content-type": "multipart/form-data"}},
+    "multipart_without_boundary": (lambda f: {"content": b"--x\r\n",
+                                              "headers": {"content-type": "multipart/form-data"}},
                                    400, "content-type", "malformed_body"),
     "garbage_multipart": (lambda f: _raw_multipart([b"\x00\x01garbage" * 100]), 400, "body", "malformed_body"),
     "unnamed_part": (lambda f: _raw_multipart([b"--BB\r\nContent-Disposition: form-data\r\n\r\nabc\r\n--BB--\r\n"]),
                      400, "body", "malformed_body"),
     "body_cut_off": (_cut_body, 400, None, "malformed_body"),
     "missing_camera": (lambda f: {"files": parts_of(f, drop=("CAM_BACK",))}, 422, "CAM_BACK", "invalid_field"),
-    "extra_camera": (lambda f: {"files": parts_of(f, extra=[("CAM_EXTRA", ("x.jpg", f["CAM_FRONT.jpg"], "image/jpeg"))])},
-                     422, "CAM_EXTRA", "unexpected_part"),
-    "duplicate_camera": (lambda f: {"files": parts_of(f, extra=[("CAM_FRONT", ("x.jpg", f["CAM_FRONT.jpg"], "image/jpeg"))])},
-                         422, "CAM_FRONT", "duplicate_part"),
+    "extra_camera": (lambda f: {"files": parts_of(f, extra=[
+        ("CAM_EXTRA", ("x.jpg", f["CAM_FRONT.jpg"], "image/jpeg"))])}, 422, "CAM_EXTRA", "unexpected_part"),
+    "duplicate_camera": (lambda f: {"files": parts_of(f, extra=[
+        ("CAM_FRONT", ("x.jpg", f["CAM_FRONT.jpg"], "image/jpeg"))])}, 422, "CAM_FRONT", "duplicate_part"),
     "undecodable_image": (lambda f: {"files": parts_of(f, replace={"CAM_FRONT": np.random.default_rng(0).bytes(5000)})},
                           422, "CAM_FRONT", "undecodable_image"),
     "truncated_jpeg": (lambda f: {"files": parts_of(f, replace={"CAM_FRONT_LEFT": f["CAM_FRONT_LEFT.jpg"][:40_000]})},
@@ -88,18 +89,20 @@ CASES = {
     "gif_image": (lambda f: {"files": parts_of(f, replace={"CAM_BACK": b"GIF89a" + b"\0" * 100})},
                   422, "CAM_BACK", "undecodable_image"),
     "image_content_type_text": (lambda f: {"files": parts_of(f, replace={
-        "CAM_FRONT": ("CAM_FRONT.jpg", f["CAM_FRONT.jpg"], "text/plain")})}, 415, "CAM_FRONT", "unsupported_media_type"),
-    "image_over_pixel_limit": (lambda f: {"files": parts_of(f, replace={"CAM_FRONT": ("CAM_FRONT.png", _png(2000, 2500), "image/png")})},
-                               413, "CAM_FRONT", "image_too_large"),
-    "calibration_missing": (lambda f: {"files": parts_of(f, drop=("calibration",))}, 422, "calibration", "invalid_field"),
+        "CAM_FRONT": ("CAM_FRONT.jpg", f["CAM_FRONT.jpg"], "text/plain")})},
+        415, "CAM_FRONT", "unsupported_media_type"),
+    "image_over_pixel_limit": (lambda f: {"files": parts_of(f, replace={
+        "CAM_FRONT": ("CAM_FRONT.png", _png(2000, 2500), "image/png")})}, 413, "CAM_FRONT", "image_too_large"),
+    "calibration_missing": (lambda f: {"files": parts_of(f, drop=("calibration",))},
+                            422, "calibration", "invalid_field"),
     "calibration_not_json": (lambda f: {"files": parts_of(f, replace={"calibration": b"{not json"})},
                              422, "calibration", "invalid_field"),
     "calibration_not_utf8": (lambda f: {"files": parts_of(f, replace={"calibration": b"\xff\xfe\xfa{}"})},
                              422, "calibration", "invalid_field"),
     "calibration_deep_nesting": (lambda f: {"files": parts_of(f, replace={"calibration": b"[" * 200_000})},
                                  422, "calibration", "invalid_field"),
-    "calibration_huge_integer": (lambda f: {"files": parts_of(f, replace={"calibration": b'{"cameras": ' + b"9" * 5000 + b"}"})},
-                                 422, "calibration", "invalid_field"),
+    "calibration_huge_integer": (lambda f: {"files": parts_of(f, replace={
+        "calibration": b'{"cameras": ' + b"9" * 5000 + b"}"})}, 422, "calibration", "invalid_field"),
     "calibration_schema": (lambda f: {"files": parts_of(f, replace={"calibration": b'{"cams": {}}'})},
                            422, "calibration", "invalid_field"),
     "calibration_nan_intrinsics": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
@@ -114,7 +117,8 @@ CASES = {
         f, _set(["cameras", "CAM_FRONT", "intrinsics"], [[1000, 0], [0, 1000]]))})},
         422, "calibration.cameras.CAM_FRONT.intrinsics", "invalid_field"),
     "calibration_not_rigid": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
-        f, _set(["cameras", "CAM_FRONT_RIGHT", "camera2ego"], [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]))})},
+        f, _set(["cameras", "CAM_FRONT_RIGHT", "camera2ego"],
+                [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]))})},
         422, "calibration.cameras.CAM_FRONT_RIGHT.camera2ego", "invalid_field"),
     "calibration_lacks_camera": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
         f, lambda c: c["cameras"].pop("CAM_BACK_LEFT"))})}, 422, "calibration.cameras", "invalid_field"),
@@ -128,15 +132,16 @@ CASES = {
     "points_missing": (lambda f: {"files": parts_of(f, drop=("points",))}, 422, "points", "invalid_field"),
     "points_not_multiple_of_20": (lambda f: {"files": parts_of(f, replace={"points": f["points.bin"][:-3]})},
                                   422, "points", "invalid_field"),
-    "points_nan": (lambda f: {"files": parts_of(f, replace={"points": _points(f, lambda p: (p.__setitem__((7, 2), np.nan), p)[1])})},
-                   422, "points", "invalid_field"),
-    "points_inf": (lambda f: {"files": parts_of(f, replace={"points": _points(f, lambda p: (p.__setitem__((0, 0), -np.inf), p)[1])})},
-                   422, "points", "invalid_field"),
+    "points_nan": (lambda f: {"files": parts_of(f, replace={
+        "points": _points(f, lambda p: (p.__setitem__((7, 2), np.nan), p)[1])})}, 422, "points", "invalid_field"),
+    "points_inf": (lambda f: {"files": parts_of(f, replace={
+        "points": _points(f, lambda p: (p.__setitem__((0, 0), -np.inf), p)[1])})}, 422, "points", "invalid_field"),
     "points_over_limit": (lambda f: {"files": parts_of(f, replace={"points": b"\0" * 20 * (MAX_POINTS + 1)})},
                           413, "points", None),
-    "points_content_type": (lambda f: {"files": parts_of(f, replace={"points": ("points.bin", f["points.bin"], "text/plain")})},
-                            415, "points", "unsupported_media_type"),
-    "body_over_limit": (lambda f: {"content": _oversize_body(f), "headers": {"content-type": "multipart/form-data; boundary=BB"}},
+    "points_content_type": (lambda f: {"files": parts_of(f, replace={
+        "points": ("points.bin", f["points.bin"], "text/plain")})}, 415, "points", "unsupported_media_type"),
+    "body_over_limit": (lambda f: {"content": _oversize_body(f),
+                                   "headers": {"content-type": "multipart/form-data; boundary=BB"}},
                         413, "body", "body_too_large"),
     "body_over_limit_chunked": (lambda f: {"content": _chunks(_oversize_body(f)),
                                            "headers": {"content-type": "multipart/form-data; boundary=BB"}},
@@ -152,6 +157,12 @@ CASES = {
         422, "calibration.cameras.CAM_BACK_LEFT.camera2ego", "invalid_field"),
     "calibration_integer_beyond_float64_lidar2ego": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
         f, _set(["lidar2ego", 2, 3], -(10 ** 309)))})}, 422, "calibration.lidar2ego", "invalid_field"),
+    # numbers written as strings or booleans were read as numbers ("0.94" -> 0.94, true -> 1)
+    "calibration_number_as_string": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
+        f, _set(["lidar2ego", 0, 3], "0.94"))})}, 422, "calibration.lidar2ego", "invalid_field"),
+    "calibration_number_as_boolean": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
+        f, _set(["cameras", "CAM_FRONT", "intrinsics", 2, 2], True))})},
+        422, "calibration.cameras.CAM_FRONT.intrinsics", "invalid_field"),
     # found probing what the fuzzing cannot send: a part name that is not ASCII is named as
     # sent (UTF-8), not as latin-1 mojibake ("CAM_FRÃ\x96NT")
     "non_ascii_part_name": (lambda f: {"files": parts_of(f, extra=[("CAM_FRÖNT", ("x.jpg", f["CAM_FRONT.jpg"],

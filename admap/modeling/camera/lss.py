@@ -14,7 +14,7 @@ order. Both formulations run in eager mode and give the same sums up to summatio
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn

@@ -3,13 +3,13 @@
 Per sample: sigmoid of the (Q, C) logits, top-``max_num`` over the flattened Q * C scores,
 label = index % C, query = index // C, points denormalised to metres over ``pc_range``
 ((x, y), or (x, y, z) for 3-D points: z over ``pc_range[2]..pc_range[5]``, as the official
-``denormalize_3d_pts``), boxes = min/max of the points' (x, y) (xyxy, metres). The official code then drops rows whose box leaves
-``post_center_range``; here every row is kept and ``valid`` says which ones the official
-code would return (``to_list`` applies it).
+``denormalize_3d_pts``), boxes = min/max of the points' (x, y) (xyxy, metres). The
+official code then drops rows whose box leaves ``post_center_range``; here every row is kept
+and ``valid`` says which ones the official code would return (``to_list`` applies it).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -274,8 +274,8 @@ class MapTRHead(nn.Module):
         all_cls, all_pts = [], []
         for index, bev_map in enumerate(maps):
             states, points = self._decode_stack(bev_map, index, n)
-            all_cls.append(torch.stack([self._classify(states[l], l)
-                                        for l in range(self.num_layers)]))
+            all_cls.append(torch.stack([self._classify(states[layer], layer)
+                                        for layer in range(self.num_layers)]))
             all_pts.append(points)
         all_cls_scores, all_pts_preds = torch.stack(all_cls), torch.stack(all_pts)
         one2one_pts = all_pts_preds[:, :, :, :q]

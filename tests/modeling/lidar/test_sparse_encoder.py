@@ -180,7 +180,8 @@ def test_eval_bn_folding_equals_separate_bn(monkeypatch, block_type):
     randomize(enc)
     g = torch.Generator().manual_seed(3)
     coords = torch.unique(torch.stack([torch.randint(0, 2, (700,), generator=g)]
-                                      + [torch.randint(0, s, (700,), generator=g) for s in cfg["sparse_shape"]], 1), dim=0)
+                                      + [torch.randint(0, s, (700,), generator=g)
+                                         for s in cfg["sparse_shape"]], 1), dim=0)
     feats = torch.randn(len(coords), 5, generator=g)
     calls = []
     orig = SparseBatchNorm.folded
@@ -218,7 +219,8 @@ def test_encoder_formulations_agree(block_type):
     assert not any(m.exportable for m in eager.modules() if hasattr(m, "exportable"))
     g = torch.Generator().manual_seed(4)
     coords = torch.unique(torch.stack([torch.randint(0, 2, (900,), generator=g)]
-                                      + [torch.randint(0, s, (900,), generator=g) for s in cfg["sparse_shape"]], 1), dim=0)
+                                      + [torch.randint(0, s, (900,), generator=g)
+                                         for s in cfg["sparse_shape"]], 1), dim=0)
     feats = torch.randn(len(coords), 5, generator=g)
     shuffle = torch.randperm(len(coords), generator=g)
     with torch.no_grad():

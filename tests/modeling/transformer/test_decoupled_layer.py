@@ -59,7 +59,7 @@ def test_layer_and_stack_load_fixture_state_dict_strictly(golden_root):
     assert kw["layer_type"] == DECOUPLED_LAYER
     assert (kw["num_vec_one2one"], kw["num_vec_one2many"], kw["num_pts_per_vec"]) == (6, 12, 5)
     decoder = MapTRDecoder(**kw)
-    assert all(isinstance(l, DecoupledDetrTransformerDecoderLayer) for l in decoder.layers)
+    assert all(isinstance(layer, DecoupledDetrTransformerDecoderLayer) for layer in decoder.layers)
     layer_sd = {k.removeprefix("layers.0."): v for k, v in fixture.state_dict.items()
                 if k.startswith("layers.0.")}
     decoder.layers[0].load_state_dict(layer_sd, strict=True)
@@ -155,7 +155,7 @@ def test_admap_config_still_builds_admap_layers(golden_root):
     meta = json.loads((golden_root / "decoder" / "meta.json").read_text())
     kw = decoder_kwargs(meta["module_kwargs"])
     assert kw["layer_type"] == "CustomDetrTransformerDecoderLayer"
-    assert all(type(l) is DecoderLayer for l in MapTRDecoder(**kw).layers)
+    assert all(type(layer) is DecoderLayer for layer in MapTRDecoder(**kw).layers)
     bad = json.loads(json.dumps(meta["module_kwargs"]))
     bad["transformerlayers"]["type"] = DECOUPLED_LAYER  # ADMap attentions / order: rejected
     with pytest.raises(ValueError):

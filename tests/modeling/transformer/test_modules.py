@@ -1,6 +1,5 @@
 """Attention, deformable attention, IIA, decoder, MPN, fuser and coder at tiny sizes."""
 import ast
-from pathlib import Path
 
 import pytest
 import torch
