@@ -97,9 +97,10 @@ def workspace(like: Tensor, numel: int) -> Tensor:
     """A per-thread scratch buffer of at least ``numel`` elements, reused by every conv: the
     gather blocks are the largest allocations of an encoder pass, and allocating them afresh
     makes the allocator map and fault in new pages for each conv. Threads never share it,
-    so concurrent requests are safe."""
+    so concurrent requests are safe. A buffer made under ``torch.inference_mode`` is an
+    inference tensor, which may not be written outside that mode, so each mode has its own."""
     buffers = _WORKSPACE.__dict__.setdefault("buffers", {})
-    key = (like.dtype, like.device)
+    key = (like.dtype, like.device, torch.is_inference_mode_enabled())
     buf = buffers.get(key)
     if buf is None or buf.numel() < numel:
         buf = buffers[key] = like.new_empty(max(numel, 1))

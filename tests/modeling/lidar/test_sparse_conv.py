@@ -354,3 +354,30 @@ def test_export_formulation_equals_eager(cls, kw, planned_paths):
         assert (a2.features > 0).any() and (a2.features == 0).any()
         nxt_eager, nxt_export = pair(SubMConv3d, dict(kernel_size=3, padding=1), 4, 5)
         torch.testing.assert_close(nxt_eager(a2).features, nxt_export(b2).features, rtol=1e-5, atol=1e-5)
+
+
+def test_planned_convs_alternate_between_inference_mode_and_no_grad():
+    """The gather workspace made under inference_mode is an inference tensor; a later
+    no_grad call must not write into it. Runs in a new thread: a fresh workspace."""
+    import threading
+
+    conv = SubMConv3d(3, 8, 3, padding=1)
+    c, f = random_sites(8, n=600)
+    with torch.no_grad():
+        expected = conv(SparseTensor(f, c, SHAPE, 2)).features.clone()
+    got, errors = [], []
+
+    def work():
+        try:
+            for mode in (torch.inference_mode, torch.no_grad, torch.inference_mode, torch.no_grad):
+                with mode():
+                    got.append(conv(SparseTensor(f, c, SHAPE, 2)).features.clone())
+        except RuntimeError as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    assert not errors, errors
+    for g in got:
+        torch.testing.assert_close(g, expected, rtol=0, atol=0)
