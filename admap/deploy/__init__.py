@@ -1,1 +1,1 @@
-"""admap/deploy."""
+"""Deployment: stripping, input/output specs, frame and output crossings, export, Triton, runtimes."""

@@ -1,1 +1,1 @@
-"""admap/training."""
+"""Training: targets, matching, losses and the synthetic-data training loop."""

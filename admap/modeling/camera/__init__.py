@@ -1,1 +1,1 @@
-"""admap/modeling/camera."""
+"""Camera branch: ResNet + FPN, the camera-aware DepthNet and the LSS view transform."""

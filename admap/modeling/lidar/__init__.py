@@ -1,1 +1,1 @@
-"""admap/modeling/lidar."""
+"""Lidar branch: hard voxelization and the sparse 3-D encoder as gather + matmul."""

@@ -1,1 +1,1 @@
-"""admap/modeling/transformer."""
+"""Transformer half: MPN neck, decoders (ADMap IIA and MapTRv2 decoupled layers), head, coder."""
