@@ -32,7 +32,8 @@ from admap.deploy.memory import peak_rss_mb
 from admap.deploy.runtime import EagerBackend, OrtBackend, TorchScriptBackend, sha256_file
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.specs import input_specs, output_specs
-from admap.deploy.strip import DeployModule, count_flops, strip_for_deploy
+from admap.deploy.strip import (DeployModule, count_flops, official_backend, one2many_drop_effect,
+                                 removed_params, strip_for_deploy)
 from admap.deploy.triton import triton_config
 from admap.modeling.checkpoint import CheckpointError, load_model
 from admap.modeling.model import build_model
@@ -139,6 +140,20 @@ def onnx_op_types(path: Path) -> tuple[list[str], list[str]]:
     return sorted(ops), sorted(domains)
 
 
+class Recorded:
+    """A backend whose answers are kept per frame object, so that one export compares each
+    backend's outputs against several references without running it again."""
+
+    def __init__(self, backend):
+        self.backend, self._outputs = backend, {}
+
+    def run(self, frame: dict) -> dict:
+        key = id(frame)
+        if key not in self._outputs:
+            self._outputs[key] = (frame, self.backend.run(frame))
+        return self._outputs[key][1]
+
+
 def check_parity(reference, backends: dict, frames: list[dict]) -> list[dict]:
     """The reference backend against each of ``backends`` (name -> backend) on each frame;
     raises :class:`ExportError` on a mismatch."""
@@ -224,11 +239,20 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     frames = parity_frames(cfg, list(parity_points) if cfg.fusion else [trace_points], seed=seed + 200)
     if cfg.fusion and any(int(f["points"].shape[0]) == trace_points for f in frames):
         raise ExportError("a parity frame has the tracing point count; choose other --parity-points")
-    reference = EagerBackend(copy.deepcopy(stripped))
-    backends = {"torchscript": TorchScriptBackend(out / TS_FILE, None, wrapper.input_names, wrapper.output_names),
-                "onnxruntime": OrtBackend(out / ONNX_FILE)}
+    reference = Recorded(EagerBackend(copy.deepcopy(stripped)))
+    backends = {"torchscript": Recorded(TorchScriptBackend(out / TS_FILE, None, wrapper.input_names,
+                                                           wrapper.output_names)),
+                "onnxruntime": Recorded(OrtBackend(out / ONNX_FILE))}
     figures = check_parity(reference, backends, frames)
     timings["parity_s"] = round(time.perf_counter() - t, 2)
+    _log("stripped model and exported graph against the official inference of the full model")
+    t = time.perf_counter()
+    try:
+        official = check_parity(official_backend(model), {"torch_stripped": reference, **backends}, frames)
+    except ExportError as exc:
+        raise ExportError(f"stripping changed the official inference: {exc}") from None
+    drop_effect = one2many_drop_effect(model, frames)
+    timings["official_parity_s"] = round(time.perf_counter() - t, 2)
     (out / TRITON_CONFIG).write_text(triton_config(cfg, out.resolve().name))
     import onnx
     import onnxruntime
@@ -256,7 +280,17 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
         "parity": {"tolerance": PARITY_TOL, "reference": "eager PyTorch (admap.deploy.runtime.EagerBackend)",
                    "trace_points": trace_points if cfg.fusion else None, "frames": figures},
         "stripped": {"params_deploy": n_params, "params_training_structure": n_full,
-                     "removed": removed, "removed_params_built": n_full - n_params},
+                     "removed": [r for r in removed if not r.get("kept")],
+                     "kept": [r for r in removed if r.get("kept")],
+                     "removed_params_built": n_full - n_params,
+                     "removed_params_listed": removed_params(removed),
+                     "official_inference_parity": {
+                         "tolerance": PARITY_TOL,
+                         "reference": "the unstripped model in eval mode as the official test code runs "
+                                      "it (forward_full: every MPN map and stack, all queries, aux heads; "
+                                      "final one-to-one outputs decoded), admap.deploy.strip.OfficialInference",
+                         "frames": official},
+                     **({"one2many_drop_effect": drop_effect} if drop_effect is not None else {})},
         "params": n_params, "gflops": round(flops / 1e9, 3),
         "export": {"timings": timings, "peak_rss_mb": round(peak_rss_mb(), 1)},
         "versions": {"admap": admap.__version__, "torch": torch.__version__, "onnx": onnx.__version__,

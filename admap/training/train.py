@@ -18,6 +18,11 @@ keeps (exactly the same voxels, so the same model outputs) plus its targets, cac
 (``--cache-dir``) and in memory. ``--augment`` adds photometric jitter per camera and random
 lidar point dropout / intensity jitter. ``--init CKPT`` continues from a checkpoint (a new
 schedule); the new checkpoint keeps the parent's training record under ``train.init``.
+
+Configs with MapTRv2's auxiliary parts (``aux_bev_seg``, ``aux_pv_seg``, ``use_depth_loss``)
+also get their GT per frame (:func:`aux_gt`: BEV / PV masks from the map GT and calibration,
+depth bins from the full lidar cloud), cached with the frame under a key that includes those
+settings; the criterion then adds those losses and the one-to-many set loss.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +48,7 @@ from admap.training.losses import VDDL_MODES, MapCriterion
 from admap.training.targets import MapTargets, build_targets
 
 CACHE_VERSION = 1
+AUX_VERSION = 1   # of the auxiliary GT arrays (part of the cache key of configs that use them)
 DEFAULT_CACHE = Path.home() / ".cache" / "admap" / "synthetic"
 
 
@@ -50,12 +56,57 @@ DEFAULT_CACHE = Path.home() / ".cache" / "admap" / "synthetic"
 
 @dataclass
 class Sample:
-    """One prepared frame: model inputs (torch, batch 1), training targets, GT for evaluation."""
+    """One prepared frame: model inputs (torch, batch 1), training targets, GT for evaluation,
+    and the auxiliary GT the config's losses need (batch 1; :func:`aux_gt`): ``bev_seg``
+    (1, S, bev_h, bev_w), ``pv_seg`` (1, N, S, fh, fw), ``depth`` (1, N, fh, fw) bins."""
 
     frame_id: str
     inputs: dict[str, Tensor]
     targets: MapTargets
     gt: list[MapElement]
+    aux: dict[str, Tensor] = field(default_factory=dict)
+
+
+# npz array name of each auxiliary GT
+AUX_ARRAYS = {"bev_seg": "aux_bev_seg", "pv_seg": "aux_pv_seg", "depth": "aux_depth"}
+
+
+def aux_keys(cfg: ADMapConfig) -> tuple[str, ...]:
+    """The auxiliary GT the config's losses need (``bev_seg``, ``pv_seg``, ``depth``)."""
+    return tuple(k for k, on in (("bev_seg", cfg.aux_bev_seg), ("pv_seg", cfg.aux_pv_seg),
+                                 ("depth", cfg.use_depth_loss)) if on)
+
+
+def aux_gt(cfg: ADMapConfig, arrays: dict, gt: Sequence[MapElement], points: np.ndarray) -> dict[str, np.ndarray]:
+    """Auxiliary GT of one frame (no batch axis), for the parts ``cfg`` turns on.
+
+    ``arrays``: the deploy inputs (calibration, batch 1); ``gt``: the map elements (lidar
+    frame); ``points``: the FULL lidar cloud (M, >=3), lidar frame, not the voxel-reduced one.
+    BEV mask on the (bev_h, bev_w) grid over ``pc_range``; PV mask at the stride
+    ``feat_down_sample`` with the lines at ground height (z = -lidar height above ground, the
+    lidar2ego z translation; nuScenes' official value is -1.6); depth bins from all points,
+    accepted on the resized image (not the padding).
+    """
+    from admap.data.preprocess import lidar2img
+    from admap.training import aux_targets as at
+
+    keys = aux_keys(cfg)
+    out: dict[str, np.ndarray] = {}
+    if not keys:
+        return out
+    l2i = lidar2img(arrays)[0]
+    if "bev_seg" in keys:
+        out["bev_seg"] = at.bev_seg_mask(gt, cfg.pc_range, (cfg.bev_h, cfg.bev_w), cfg.seg_classes,
+                                         class_names=cfg.class_names).numpy()
+    if "pv_seg" in keys:
+        z = -float(np.asarray(arrays["lidar2ego"])[0][2, 3])
+        out["pv_seg"] = at.pv_seg_mask(gt, l2i, cfg.image_size, cfg.feat_down_sample, z=z,
+                                       num_seg_classes=cfg.seg_classes, class_names=cfg.class_names).numpy()
+    if "depth" in keys:
+        resized = tuple(int(s * cfg.image_scale) for s in cfg.source_image_size)
+        out["depth"] = at.depth_targets(np.asarray(points)[:, :3], l2i, cfg.image_size, cfg.dbound,
+                                        cfg.feat_down_sample, valid_hw=resized).numpy()
+    return out
 
 
 def voxel_kept_points(points: np.ndarray, cfg: ADMapConfig) -> np.ndarray:
@@ -74,6 +125,11 @@ def _cache_key(cfg: ADMapConfig) -> str:
     spec = dict(v=CACHE_VERSION, cams=cfg.camera_names, size=cfg.image_size, scale=cfg.image_scale,
                 mean=cfg.img_mean, std=cfg.img_std, fusion=cfg.fusion, lr=cfg.lidar_range,
                 lv=cfg.lidar_voxel_size, mp=cfg.max_points_per_voxel, mv=max(cfg.max_voxels))
+    keys = aux_keys(cfg)
+    if keys:   # frames with auxiliary GT get their own folder (configs without keep theirs)
+        spec["aux"] = dict(keys=keys, classes=cfg.class_names, pc=cfg.pc_range, bev=(cfg.bev_h, cfg.bev_w),
+                           seg=cfg.seg_classes, stride=cfg.feat_down_sample, db=cfg.dbound,
+                           src=cfg.source_image_size, v=AUX_VERSION)
     return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -83,10 +139,13 @@ def _prepare_arrays(cfg: ADMapConfig, seed: int, index: int, layout: str | None)
 
     frame = generate_frame(seed, index, layout)
     arrays = frame_inputs(frame, cfg, validate=False).arrays
-    arrays["points"] = voxel_kept_points(arrays["points"], cfg) if cfg.fusion else \
-        np.zeros((0, frame.points.shape[1]), np.float32)
     classes = {c: i for i, c in enumerate(cfg.class_names)}
     gt = [e for e in frame.gt or [] if e.cls in classes]
+    # auxiliary GT from the full cloud, before the voxel reduction
+    for k, v in aux_gt(cfg, arrays, gt, frame.points).items():
+        arrays[AUX_ARRAYS[k]] = v
+    arrays["points"] = voxel_kept_points(arrays["points"], cfg) if cfg.fusion else \
+        np.zeros((0, frame.points.shape[1]), np.float32)
     arrays["gt_cls"] = np.array([classes[e.cls] for e in gt], dtype=np.int64)
     arrays["gt_offsets"] = np.cumsum([0] + [len(e.points) for e in gt]).astype(np.int64)
     arrays["gt_points"] = (np.concatenate([e.points for e in gt]) if gt else np.zeros((0, 2))).astype(np.float64)
@@ -100,7 +159,9 @@ def _sample_from_arrays(arrays: dict, cfg: ADMapConfig) -> Sample:
           for i, c in enumerate(arrays["gt_cls"])]
     inputs = {k: torch.from_numpy(np.ascontiguousarray(arrays[k]))
               for k in ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points")}
-    return Sample(str(arrays["frame_id"]), inputs, build_targets(gt, cfg.class_names, cfg.pc_range, cfg.num_pts), gt)
+    aux = {k: torch.from_numpy(np.ascontiguousarray(arrays[AUX_ARRAYS[k]]))[None] for k in aux_keys(cfg)}
+    return Sample(str(arrays["frame_id"]), inputs, build_targets(gt, cfg.class_names, cfg.pc_range, cfg.num_pts), gt,
+                  aux)
 
 
 def load_samples(cfg: ADMapConfig, seed: int, indices: Sequence[int], cache_dir: Path | None = DEFAULT_CACHE,
@@ -122,6 +183,8 @@ def load_samples(cfg: ADMapConfig, seed: int, indices: Sequence[int], cache_dir:
                     arrays = {k: z[k] for k in z.files}
             except (OSError, ValueError):
                 arrays = None
+            if arrays is not None and any(AUX_ARRAYS[k] not in arrays for k in aux_keys(cfg)):
+                arrays = None   # prepared without the auxiliary GT this config needs
         if arrays is None:
             arrays = _prepare_arrays(cfg, seed, index, layout)
             if path is not None:
@@ -240,6 +303,7 @@ class TrainConfig:
     augment: bool = False
     eval_every: int = 0
     precise_bn: int = 0
+    log_every: int = 50
 
     def warmup_steps(self) -> int:
         return self.warmup if self.warmup is not None else min(500, max(1, self.steps // 10))
@@ -293,20 +357,23 @@ def train(model, train_samples: Sequence[Sample], tc: TrainConfig, eval_samples:
         sample = train_samples[int(rng.integers(len(train_samples)))]
         inputs = augment_inputs(sample.inputs, gen) if tc.augment else sample.inputs
         outputs = model.forward_full(**inputs)
-        losses = criterion(outputs, [sample.targets])
+        losses = criterion(outputs, [sample.targets], sample.aux or None)
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
         opt.step()
         vals = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss")}
         running = vals if running is None else {k: 0.95 * running[k] + 0.05 * vals[k] for k in vals}
+        every = max(1, tc.log_every)
         if step % 10 == 0 or step == tc.steps:
             bar.set_postfix(loss=f"{running['loss']:.2f}", pts=f"{running['loss_pts']:.2f}",
                             cls=f"{running['loss_cls']:.2f}", vddl=f"{running['loss_vddl']:.2f}",
                             gn=f"{float(gnorm):.1f}")
-        if log and (step % 50 == 0 or step == tc.steps):
+        if log and (step == 1 or step % every == 0 or step == tc.steps):
+            # loss_*: running average (EMA 0.95); step_loss_*: this step's values
             log({"step": step, "lr": tc.lr * f, "grad_norm": float(gnorm),
-                 **{k: round(v, 5) for k, v in running.items()}})
+                 **{k: round(v, 5) for k, v in running.items()},
+                 **{f"step_{k}": round(v, 5) for k, v in vals.items()}})
         if (tc.eval_every and step % tc.eval_every == 0) or step == tc.steps:
             do_eval(step)
             if stop_when is not None and stop_when(history[-1]):
@@ -344,6 +411,7 @@ def main(argv=None) -> int:
     ap.add_argument("--precise-bn", type=int, default=0, help="recompute BN statistics on N frames before each eval")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     ap.add_argument("--log", type=Path, help="append JSON lines of losses and evaluations here")
+    ap.add_argument("--log-every", type=int, default=50, help="log the losses every K steps (and at step 1)")
     ap.add_argument("--init", type=Path, help="start from this admap checkpoint")
     ap.add_argument("--eval", type=Path, metavar="CKPT", help="only evaluate this checkpoint on held-out frames")
     ap.add_argument("--no-progress", action="store_true")
@@ -396,7 +464,7 @@ def main(argv=None) -> int:
                                 desc="held-out frames") if args.eval_frames else []
     tc = TrainConfig(steps=args.steps, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult, warmup=args.warmup,
                      seed=args.seed, vddl_mode=args.vddl_mode, augment=args.augment,
-                     eval_every=args.eval_every, precise_bn=args.precise_bn)
+                     eval_every=args.eval_every, precise_bn=args.precise_bn, log_every=args.log_every)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     history = train(model, train_samples, tc, eval_samples, out=args.out, progress=progress, log=log,

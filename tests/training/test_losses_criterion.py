@@ -91,3 +91,73 @@ def test_frame_without_gt_trains_classification_only():
 def test_mismatched_batch_is_an_error():
     with pytest.raises(ValueError):
         MapCriterion.from_config(CFG)(fake_outputs(), targets() * 2)
+
+
+# ----------------------------------------------------------------------------- auxiliary losses
+
+AUX_CFG = get_config("tiny_admapv2")
+
+
+def aux_outputs(seed=0, s=3, b=1, n=2, q=6, k=3):
+    g = torch.Generator().manual_seed(seed)
+    out = fake_outputs(seed, s=s, q=q)
+    out["one2many_outs"] = {"all_cls_scores": torch.randn((s, 2, b, k * q, 3), generator=g).requires_grad_(),
+                            "all_pts_preds": torch.rand((s, 2, b, k * q, 20, 2), generator=g).requires_grad_()}
+    out["seg"] = torch.randn((s, b, 1, 8, 4), generator=g).requires_grad_()
+    out["pv_seg"] = torch.randn((b, n, 1, 3, 5), generator=g).requires_grad_()
+    out["depth"] = torch.softmax(torch.randn((b, n, 68, 3, 5), generator=g), 2).requires_grad_()
+    aux = {"bev_seg": (torch.rand((b, 1, 8, 4), generator=g) > 0.5).float(),
+           "pv_seg": (torch.rand((b, n, 1, 3, 5), generator=g) > 0.7).float(),
+           "depth": torch.randint(-1, 68, (b, n, 3, 5), generator=g)}
+    return out, aux
+
+
+def test_aux_losses_follow_the_config():
+    from admap.training.aux_targets import repeat_targets
+    from admap.training.losses import depth_loss, seg_loss
+
+    out, aux = aux_outputs()
+    crit = MapCriterion.from_config(AUX_CFG)
+    assert crit.aux_targets_needed == ("bev_seg", "pv_seg", "depth") and crit.k_one2many == 3
+    res = crit(out, targets(), aux)
+    # BEV seg: once per stack, no stack weights
+    seg = sum(seg_loss(out["seg"][s], aux["bev_seg"], AUX_CFG.seg_pos_weight, AUX_CFG.loss_seg_weight)
+              for s in range(3))
+    assert res["loss_seg"].item() == pytest.approx(seg.item(), rel=1e-6)
+    pv = seg_loss(out["pv_seg"], aux["pv_seg"], AUX_CFG.pv_seg_pos_weight, AUX_CFG.loss_pv_seg_weight)
+    assert res["loss_pv_seg"].item() == pytest.approx(pv.item(), rel=1e-6)
+    assert res["loss_depth"].item() == pytest.approx(depth_loss(out["depth"], aux["depth"], 3.0).item(), rel=1e-6)
+    # one2many: the same set loss on the GT repeated k times
+    plain = MapCriterion.from_config(AUX_CFG.replace(num_vec_one2many=0, aux_bev_seg=False, aux_pv_seg=False,
+                                                     use_depth_loss=False))
+    many = plain(out["one2many_outs"], repeat_targets(targets(), 3))
+    for k in COMPONENTS:
+        assert res[f"loss_{k}_one2many"].item() == pytest.approx(many[f"loss_{k}"].item(), rel=1e-6)
+    one = plain(out, targets())
+    for k in COMPONENTS:
+        assert res[f"loss_{k}"].item() == pytest.approx(one[f"loss_{k}"].item(), rel=1e-6)
+    parts = [v for k, v in res.items() if k.startswith("loss_")]
+    assert res["loss"].item() == pytest.approx(sum(p.item() for p in parts), rel=1e-6)
+    res["loss"].backward()
+    for t in (out["seg"], out["pv_seg"], out["depth"], out["one2many_outs"]["all_pts_preds"]):
+        assert t.grad is not None and t.grad.abs().sum() > 0
+
+
+def test_one2many_lambda_and_missing_aux_targets():
+    out, aux = aux_outputs()
+    half = MapCriterion.from_config(AUX_CFG.replace(lambda_one2many=0.5))(out, targets(), aux)
+    full = MapCriterion.from_config(AUX_CFG)(out, targets(), aux)
+    assert half["loss_pts_one2many"].item() == pytest.approx(0.5 * full["loss_pts_one2many"].item(), rel=1e-6)
+    with pytest.raises(ValueError, match="aux_targets"):
+        MapCriterion.from_config(AUX_CFG)(out, targets())
+    # configs without aux parts ignore them and log only the set loss
+    res = MapCriterion.from_config(CFG)(out, targets(), aux)
+    assert sorted(k for k in res if k.startswith("loss_")) == sorted(f"loss_{k}" for k in COMPONENTS)
+
+
+def test_maptrv2_presets_have_no_vddl():
+    from admap.config.presets import PRESETS
+
+    for name, cfg in PRESETS.items():
+        if cfg.family == "maptrv2":
+            assert cfg.loss_vddl_weight == 0.0, name

@@ -10,6 +10,24 @@ with the weights of the config (official 2, 5, 0.005, 1). Focal is normalised by
 of matched queries over the batch (at least 1), as are the point losses. The total is
 ``sum_s stack_weight[s] * sum_l L(s, l)``; the official stack weights are 0.5 for the two
 MPN side branches and 1.0 for the compressed map's stack (the one inference decodes).
+
+MapTRv2's auxiliary losses (``/work/shared/spec/MAPTRV2.md``), each on when the config asks
+for it (:meth:`MapCriterion.from_config`) and fed by ``aux_targets`` (batched, see
+:meth:`MapCriterion.forward`; built by :mod:`admap.training.aux_targets`):
+
+* ``loss_seg``: BEV segmentation, :func:`~admap.training.losses.segmentation.seg_loss`
+  (BCE, pos_weight ``seg_pos_weight``, times ``loss_seg_weight``) on every decoder input map
+  (``outputs["seg"]``, one per stack), summed over the stacks *without* the stack weights
+  (ADMap with MPN: once per branch; MapTRv2: one map);
+* ``loss_pv_seg``: PV segmentation on ``outputs["pv_seg"]`` (``pv_seg_pos_weight``,
+  ``loss_pv_seg_weight``);
+* ``loss_depth``: :func:`~admap.training.losses.depth.depth_loss` on the DepthNet softmax
+  ``outputs["depth"]`` (times ``loss_depth_weight``);
+* one-to-many: the GT repeated ``k_one2many`` times
+  (:func:`~admap.training.aux_targets.repeat_targets`), the same set loss (stacks, layers,
+  stack weights) on ``outputs["one2many_outs"]``, times ``lambda_one2many``, logged as
+  ``loss_<part>_one2many``. (The ADMap research code runs it only with the depth loss on;
+  here it runs whenever the config has one-to-many queries.)
 """
 from __future__ import annotations
 
@@ -19,13 +37,17 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from admap.training.aux_targets import repeat_targets
+from admap.training.losses.depth import depth_loss
 from admap.training.losses.focal import sigmoid_focal_loss
 from admap.training.losses.points import direction_cosine_loss, points_l1_loss
+from admap.training.losses.segmentation import seg_loss
 from admap.training.losses.vddl import VDDL_MODES, vddl_loss
 from admap.training.matching import MatchResult, hungarian_match
 from admap.training.targets import MapTargets, denormalize_points
 
 COMPONENTS = ("cls", "pts", "dir", "vddl")
+AUX_COMPONENTS = ("seg", "pv_seg", "depth")
 
 
 def official_stack_weights(num_stacks: int) -> list[float]:
@@ -56,12 +78,19 @@ class MapCriterion(nn.Module):
             "off".
         stack_weights: per decoder stack; default :func:`official_stack_weights`.
         match_weights: (class, points) cost weights of the assigner (official 2, 5).
+        bev_seg: ``(pos_weight, weight)`` of the BEV segmentation loss, or None (off).
+        pv_seg: ``(pos_weight, weight)`` of the PV segmentation loss, or None (off).
+        depth_weight: weight of the depth loss, or None (off).
+        k_one2many: GT repetitions of the one-to-many loss (0: off).
+        lambda_one2many: weight of the one-to-many set loss.
     """
 
     def __init__(self, pc_range: Sequence[float], num_classes: int = 3,
                  weights: Sequence[float] = (2.0, 5.0, 0.005, 1.0), vddl_mode: str = "paper",
                  stack_weights: Sequence[float] | None = None,
-                 match_weights: Sequence[float] = (2.0, 5.0), alpha: float = 0.25, gamma: float = 2.0):
+                 match_weights: Sequence[float] = (2.0, 5.0), alpha: float = 0.25, gamma: float = 2.0,
+                 bev_seg: Sequence[float] | None = None, pv_seg: Sequence[float] | None = None,
+                 depth_weight: float | None = None, k_one2many: int = 0, lambda_one2many: float = 1.0):
         super().__init__()
         if vddl_mode not in VDDL_MODES:
             raise ValueError(f"vddl_mode must be one of {VDDL_MODES}, got {vddl_mode!r}")
@@ -72,12 +101,33 @@ class MapCriterion(nn.Module):
         self.stack_weights = None if stack_weights is None else [float(w) for w in stack_weights]
         self.match_weights = tuple(float(w) for w in match_weights)
         self.alpha, self.gamma = alpha, gamma
+        self.bev_seg = None if bev_seg is None else tuple(float(v) for v in bev_seg)
+        self.pv_seg = None if pv_seg is None else tuple(float(v) for v in pv_seg)
+        self.depth_weight = None if depth_weight is None else float(depth_weight)
+        if isinstance(k_one2many, bool) or int(k_one2many) != k_one2many or k_one2many < 0:
+            raise ValueError(f"k_one2many must be a non-negative integer, got {k_one2many!r}")
+        self.k_one2many = int(k_one2many)
+        self.lambda_one2many = float(lambda_one2many)
 
     @classmethod
     def from_config(cls, cfg, vddl_mode: str = "paper", **kwargs) -> MapCriterion:
+        """Weights and switches of ``cfg``: the set loss, and the auxiliary losses the config
+        turns on (``aux_bev_seg``, ``aux_pv_seg``, ``use_depth_loss``, one-to-many queries)."""
+        aux = dict(bev_seg=(cfg.seg_pos_weight, cfg.loss_seg_weight) if cfg.aux_bev_seg else None,
+                   pv_seg=(cfg.pv_seg_pos_weight, cfg.loss_pv_seg_weight) if cfg.aux_pv_seg else None,
+                   depth_weight=cfg.loss_depth_weight if cfg.use_depth_loss else None,
+                   k_one2many=cfg.k_one2many if cfg.num_vec_one2many else 0,
+                   lambda_one2many=cfg.lambda_one2many)
+        aux.update(kwargs)
         return cls(cfg.pc_range, cfg.num_classes,
                    (cfg.loss_cls_weight, cfg.loss_pts_weight, cfg.loss_dir_weight, cfg.loss_vddl_weight),
-                   vddl_mode=vddl_mode, **kwargs)
+                   vddl_mode=vddl_mode, **aux)
+
+    @property
+    def aux_targets_needed(self) -> tuple[str, ...]:
+        """The ``aux_targets`` keys :meth:`forward` needs: ``bev_seg``, ``pv_seg``, ``depth``."""
+        return tuple(k for k, on in (("bev_seg", self.bev_seg is not None), ("pv_seg", self.pv_seg is not None),
+                                     ("depth", self.depth_weight is not None)) if on)
 
     @property
     def metric_scale(self) -> tuple[float, float]:
@@ -124,14 +174,8 @@ class MapCriterion(nn.Module):
         out["num_pos"] = torch.tensor(float(lt.num_pos))
         return out
 
-    def forward(self, outputs: dict, targets: Sequence[MapTargets]) -> dict[str, Tensor]:
-        """``outputs``: ``all_cls_scores`` (S, L, B, Q, C) and ``all_pts_preds`` (S, L, B, Q, P, 2).
-
-        Returns ``loss`` (weighted total, with gradient), ``loss_<part>`` (weighted parts summed
-        over stacks and layers), ``final_<part>`` (unweighted parts of the last layer of the
-        last stack), ``num_pos`` (matches of that layer).
-        """
-        cls_all, pts_all = outputs["all_cls_scores"], outputs["all_pts_preds"]
+    def set_loss(self, cls_all: Tensor, pts_all: Tensor, targets: Sequence[MapTargets]):
+        """Weighted set-loss parts over every stack and layer, and the last layer's components."""
         s_count, l_count = cls_all.shape[:2]
         if cls_all.shape[2] != len(targets):
             raise ValueError(f"{cls_all.shape[2]} frames predicted, {len(targets)} targets given")
@@ -146,8 +190,62 @@ class MapCriterion(nn.Module):
                 for k in COMPONENTS:
                     parts[k] = parts[k] + sw[s] * self.weights[k] * comp[k]
                 last = comp
-        out = {"loss": sum(parts.values())}
-        out.update({f"loss_{k}": v for k, v in parts.items()})
+        return parts, last
+
+    def aux_losses(self, outputs: dict, aux_targets: dict | None) -> dict[str, Tensor]:
+        """``seg`` / ``pv_seg`` / ``depth`` (weighted) of the losses that are on."""
+        needed = self.aux_targets_needed
+        missing = [k for k in needed if not aux_targets or aux_targets.get(k) is None]
+        if missing:
+            raise ValueError(f"the criterion needs aux_targets {list(missing)} (the config turns those losses on)")
+        out: dict[str, Tensor] = {}
+        if self.bev_seg is not None:
+            if "seg" not in outputs:
+                raise ValueError("BEV segmentation loss on, but the outputs have no 'seg' (model without seg_head)")
+            seg = outputs["seg"]                               # (S, B, C, H, W): one map per stack
+            target = aux_targets["bev_seg"].to(seg.device)
+            out["seg"] = sum(seg_loss(seg[s], target, *self.bev_seg) for s in range(seg.shape[0]))
+        if self.pv_seg is not None:
+            if "pv_seg" not in outputs:
+                raise ValueError("PV segmentation loss on, but the outputs have no 'pv_seg'")
+            out["pv_seg"] = seg_loss(outputs["pv_seg"], aux_targets["pv_seg"].to(outputs["pv_seg"].device),
+                                     *self.pv_seg)
+        if self.depth_weight is not None:
+            if outputs.get("depth") is None:
+                raise ValueError("depth loss on, but the outputs have no 'depth' (DepthNet softmax)")
+            out["depth"] = depth_loss(outputs["depth"], aux_targets["depth"], self.depth_weight)
+        return out
+
+    def forward(self, outputs: dict, targets: Sequence[MapTargets],
+                aux_targets: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+        """``outputs``: ``all_cls_scores`` (S, L, B, Q, C) and ``all_pts_preds`` (S, L, B, Q, P, 2);
+        with the auxiliary losses on also ``one2many_outs``, ``seg`` (S, B, C, H, W), ``pv_seg``
+        (B, N, C, fh, fw), ``depth`` (B, N, D, fh, fw) (:meth:`ADMap.forward_full`).
+        ``aux_targets``: ``bev_seg`` (B, C, H, W), ``pv_seg`` (B, N, C, fh, fw) masks and
+        ``depth`` (B, N, fh, fw) bins (-1: no depth), the ones :attr:`aux_targets_needed`.
+
+        Returns ``loss`` (weighted total, with gradient), ``loss_<part>`` (weighted parts summed
+        over stacks and layers), ``final_<part>`` (unweighted parts of the last layer of the
+        last stack), ``num_pos`` (matches of that layer); with the auxiliary losses
+        ``loss_seg`` / ``loss_pv_seg`` / ``loss_depth`` and ``loss_<part>_one2many`` (times
+        ``lambda_one2many``).
+        """
+        parts, last = self.set_loss(outputs["all_cls_scores"], outputs["all_pts_preds"], targets)
+        total = sum(parts.values())
+        out = {f"loss_{k}": v for k, v in parts.items()}
+        if self.k_one2many:
+            many = outputs.get("one2many_outs")
+            if many is None:
+                raise ValueError("one-to-many loss on (k_one2many > 0), but the outputs have no 'one2many_outs'")
+            many_parts, _ = self.set_loss(many["all_cls_scores"], many["all_pts_preds"],
+                                          repeat_targets(list(targets), self.k_one2many))
+            for k, v in many_parts.items():
+                out[f"loss_{k}_one2many"] = self.lambda_one2many * v
+                total = total + out[f"loss_{k}_one2many"]
+        for k, v in self.aux_losses(outputs, aux_targets).items():
+            out[f"loss_{k}"] = v
+            total = total + v
+        out = {"loss": total, **out}
         out.update({f"final_{k}": last[k].detach() for k in COMPONENTS})
         out["num_pos"] = last["num_pos"]
         return out

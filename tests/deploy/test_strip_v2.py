@@ -1,0 +1,136 @@
+"""Stripping MapTRv2 / ADMapv2 for deploy: the auxiliary segmentation heads, the depth-loss
+path and MapTRv2's one-to-many queries go; ADMap's one-to-many queries stay (measured); the
+stripped model and the exported graph equal the official inference of the full model."""
+import json
+
+import pytest
+import torch
+
+from admap import build_model
+from admap.deploy.sample_inputs import sample_inputs
+from admap.deploy.strip import (DeployModule, OfficialInference, not_built, one2many_drop_effect,
+                                removed_params, strip_for_deploy)
+
+TOL = 1e-4
+_RUNS: dict = {}
+
+
+def _params(model) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def _run(name: str):
+    """(model, stripped, removed, inputs, official outputs, stripped outputs), once per name."""
+    if name not in _RUNS:
+        model = build_model(name, seed=0).eval()
+        stripped, removed = strip_for_deploy(model, exportable=False)
+        inputs = sample_inputs(model.cfg, num_points=3000, seed=4)
+        official = OfficialInference(model)
+        args = [inputs[k] for k in official.input_names]
+        with torch.no_grad():
+            ref = dict(zip(official.output_names, official(*args)))
+            got = stripped.forward_deploy(**inputs)
+            dep = model.forward_deploy(**inputs)
+        for k in ("cls_logits", "pts_norm"):  # the official structure = the unstripped deploy forward
+            torch.testing.assert_close(dep[k], ref[k], atol=1e-5, rtol=0)
+        _RUNS[name] = model, stripped, removed, inputs, ref, got
+    return _RUNS[name]
+
+
+@pytest.fixture(params=["tiny_maptrv2", "tiny_admapv2"])
+def run(request):
+    return _run(request.param)
+
+
+def test_stripped_equals_official_inference(run):
+    _, _, _, _, ref, got = run
+    for k in ("cls_logits", "pts_norm", "scores", "pts"):
+        assert float((got[k] - ref[k]).abs().max()) <= TOL, k
+    assert torch.equal(got["labels"], ref["labels"])
+
+
+def test_removed_groups_and_param_counts(run):
+    model, stripped, removed, _, _, _ = run
+    cfg, head = model.cfg, model.pts_bbox_head
+    groups = {r["group"]: r for r in removed}
+    assert all(r["reason"] and r["params"] >= 0 for r in removed)
+    assert removed_params(removed) == _params(model) - _params(stripped) > 0
+    for name in ("seg_head", "pv_seg_head"):
+        entry = groups[f"pts_bbox_head.{name}"]
+        assert entry["params"] == _params(getattr(head, name)) > 0 and not entry.get("not_built")
+        assert _params(getattr(stripped.pts_bbox_head, name)) == 0
+    assert groups["depth_loss"]["params"] == 0 and not groups["depth_loss"].get("not_built")
+    assert set(not_built(cfg)) == {"grid_mask"}  # every auxiliary part is built in these presets
+    assert not any(r.get("not_built") and r["group"] != "grid_mask" for r in removed)
+    q, m, e = cfg.num_vec, cfg.num_vec_one2many, 2 * cfg.embed_dims
+    rows = groups[f"pts_bbox_head.instance_embedding.weight[{q}:{q + m}]"]
+    assert rows["params"] == m * e
+    emb = stripped.pts_bbox_head.instance_embedding.weight
+    if cfg.family == "maptrv2":
+        assert not rows.get("kept") and tuple(emb.shape) == (q, e)
+        torch.testing.assert_close(emb, head.instance_embedding.weight[:q], atol=0, rtol=0)
+        assert set(stripped.state_dict()) <= set(model.state_dict())  # names kept
+    else:
+        assert rows["kept"] is True and tuple(emb.shape) == (q + m, e)
+        assert len(groups) == len(removed)
+
+
+def test_one2many_drop_effect(run):
+    model, _, _, inputs, _, _ = run
+    effect = one2many_drop_effect(model, inputs)
+    assert effect["num_vec_one2many"] == model.cfg.num_vec_one2many
+    if model.cfg.family == "maptrv2":  # the one2one queries run alone: exact up to float rounding
+        assert effect["cls_logits.max_abs_change"] <= 1e-5 and effect["pts_norm.max_abs_change"] <= 1e-5
+        assert not effect["labels_changed"]
+    else:
+        assert effect["cls_logits.max_abs_change"] > 1e-4 and effect["pts_norm.max_abs_change"] > 1e-5
+    assert one2many_drop_effect(build_model("tiny_camera", seed=0).eval(), inputs) is None
+
+
+def test_deploy_wrapper_of_stripped_maptrv2_runs_the_sliced_queries():
+    model, stripped, _, inputs, ref, _ = _run("tiny_maptrv2")
+    wrapper = DeployModule(strip_for_deploy(model)[0]).eval()
+    with torch.no_grad():
+        out = dict(zip(wrapper.output_names, wrapper(*[inputs[k] for k in wrapper.input_names])))
+    assert out["cls_logits"].shape[1] == model.cfg.num_vec
+    assert float((out["cls_logits"] - ref["cls_logits"]).abs().max()) <= TOL
+
+
+@pytest.fixture(scope="module")
+def admapv2_dir(tmp_path_factory):
+    from admap.deploy.export import export_model
+
+    out = tmp_path_factory.mktemp("models") / "tiny_admapv2"
+    export_model(config="tiny_admapv2", init="random", seed=0, out=out)
+    return out
+
+
+def test_admapv2_export_manifest(admapv2_dir):
+    from admap.deploy.triton import check_triton_entry
+
+    m = json.loads((admapv2_dir / "manifest.json").read_text())
+    st = m["stripped"]
+    model, stripped, removed, _, _, _ = _run("tiny_admapv2")
+    want = {r["group"]: r for r in removed if not r.get("kept")}
+    got = {r["group"]: r for r in st["removed"]}
+    assert got.keys() == want.keys()
+    for g, r in want.items():
+        assert got[g]["params"] == r["params"] and got[g]["reason"] == r["reason"]
+    for g in ("pts_bbox_head.seg_head", "pts_bbox_head.pv_seg_head", "depth_loss",
+              "pts_bbox_head.transformer.decoder.0", "pts_bbox_head.cls_branches.0"):
+        assert g in got
+    assert st["removed_params_built"] == st["removed_params_listed"] == _params(model) - _params(stripped)
+    assert st["params_deploy"] == m["params"] == _params(stripped)
+    [kept] = st["kept"]
+    assert kept["kept"] and kept["params"] == 30 * 64 and kept["reason"]
+    effect = st["one2many_drop_effect"]
+    assert effect["cls_logits.max_abs_change"] > 0 and effect["pts_norm.max_abs_change"] > 0
+    for section in (m["parity"]["frames"], st["official_inference_parity"]["frames"]):
+        assert section
+        for row in section:
+            errs = [v for k, v in row.items() if k.endswith(("cls_logits.max_abs_err", "pts_norm.max_abs_err"))]
+            assert errs and max(errs) <= TOL
+            assert all(v for k, v in row.items() if k.endswith("labels_identical"))
+    assert {k.split(".")[0] for k in st["official_inference_parity"]["frames"][0] if "." in k} == {
+        "torch_stripped", "torchscript", "onnxruntime"}
+    assert check_triton_entry(admapv2_dir) == []
