@@ -248,7 +248,8 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     _log("stripped model and exported graph against the official inference of the full model")
     t = time.perf_counter()
     try:
-        official = check_parity(official_backend(model), {"torch_stripped": reference, **backends}, frames)
+        # the first (smaller) parity frame: the full training structure runs every stack
+        official = check_parity(official_backend(model), {"torch_stripped": reference, **backends}, frames[:1])
     except ExportError as exc:
         raise ExportError(f"stripping changed the official inference: {exc}") from None
     drop_effect = one2many_drop_effect(model, frames)

@@ -173,7 +173,7 @@ def build_model(name_or_config: str | ADMapConfig | dict = "nuscenes_fusion", se
                 exportable: bool = False) -> ADMap:
     """Build the model for a preset name, an :class:`ADMapConfig` or a config dict.
 
-    ``seed`` gives reproducible random weights (the default model until a trained one ships);
+    ``seed`` gives reproducible random weights (architecture checks, export without weights);
     ``exportable`` builds the export formulation of the layers that have two (see
     :class:`ADMap`), which does not change the weights a seed gives.
     """

@@ -101,7 +101,8 @@ def admapv2_dir(tmp_path_factory):
     from admap.deploy.export import export_model
 
     out = tmp_path_factory.mktemp("models") / "tiny_admapv2"
-    export_model(config="tiny_admapv2", init="random", seed=0, out=out)
+    export_model(config="tiny_admapv2", init="random", seed=0, out=out, trace_points=9_000,
+                 parity_points=(20_000, 31_000))
     return out
 
 
