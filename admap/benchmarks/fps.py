@@ -42,8 +42,8 @@ from admap.config.resolve import resolve_config
 from admap.deploy.elements import elements_for
 from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.memory import peak_rss_mb, rss_mb
-from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchBackend, TorchScriptBackend
-from admap.deploy.strip import strip_for_deploy
+from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
+from admap.deploy.strip import official_backend, strip_for_deploy
 
 STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
           ("DepthNet", ("pts_bbox_head.transformer.encoder.depth_net",)),
@@ -87,20 +87,6 @@ def synthetic_frame(seed: int):
     return generate_frame(seed)
 
 
-class _Official(TorchBackend):
-    """The research code's inference: full structure, all stacks, then decode the final one."""
-
-    output_names = ["scores", "labels", "pts"]
-
-    def __init__(self, model, names):
-        self.model, self.input_names = model, names
-
-    def _call(self, *args):
-        full = self.model.forward_full(*args)
-        dec = self.model.pts_bbox_head.coder.decode(full["final_cls_logits"], full["final_pts_norm"])
-        return dec["scores"], dec["labels"], dec["pts"]
-
-
 def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int):
     if backend == "torch":
         return EagerBackend(stripped, threads)
@@ -108,7 +94,7 @@ def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int
         return TorchScriptBackend(md, threads)
     if backend == "ort":
         return OrtBackend(md, threads, spin=False)  # backends interleave: no busy-waiting
-    return _Official(model, names)
+    return official_backend(model)
 
 
 def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path) -> float | None:
