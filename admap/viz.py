@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from admap.data.frame import MAP_CLASSES, FrameError, MapElement, SensorFrame
+from admap.config.constants import MAP_CLASSES, MAP_CLASSES_CENTERLINE
+from admap.data.frame import FrameError, MapElement, SensorFrame
 
-CLASS_COLORS = {"divider": "#ff8c00", "ped_crossing": "#1f5fd6", "boundary": "#16a34a"}
+CLASS_COLORS = {"divider": "#ff8c00", "ped_crossing": "#1f5fd6", "boundary": "#16a34a", "centerline": "#9333ea"}
 PC_RANGE = (-15.0, -30.0, 15.0, 30.0)
 PANEL_ORDER = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
                ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -42,9 +43,11 @@ def ground_z(frame: SensorFrame, xy: np.ndarray) -> np.ndarray:
 
 
 def project_polyline(frame: SensorFrame, camera: str, xy: np.ndarray) -> list[np.ndarray]:
-    """Pixel polylines of a ground polyline in one camera, split where it passes behind it."""
+    """Pixel polylines of a polyline in one camera, split where it passes behind it: 2-D points
+    are drawn on the ground plane, 3-D ones where they are."""
     p = densify(xy)
-    pts = np.concatenate([p, ground_z(frame, p)[:, None], np.ones((len(p), 1))], axis=1)
+    z = p[:, 2] if p.shape[1] > 2 else ground_z(frame, p)
+    pts = np.concatenate([p[:, :2], z[:, None], np.ones((len(p), 1))], axis=1)
     cam = pts @ frame.lidar2image(camera).T
     front = cam[:, 2] > NEAR
     uv = cam[:, :2] / np.where(front, cam[:, 2], 1.0)[:, None]
@@ -132,7 +135,8 @@ def render(frame: SensorFrame, predictions: Sequence[MapElement] | None = None,
                 _draw_camera(ax, frame, name, gt, preds, scale=0.5)
             else:
                 ax.axis("off")
-    handles = [Line2D([], [], color=CLASS_COLORS[c], lw=2, label=c) for c in MAP_CLASSES]
+    shown = MAP_CLASSES_CENTERLINE if any(e.cls == "centerline" for e in [*gt, *preds]) else MAP_CLASSES
+    handles = [Line2D([], [], color=CLASS_COLORS[c], lw=2, label=c) for c in shown]
     fig.legend(handles=handles, loc="upper right", ncol=3, fontsize=8, frameon=False)
     fig.suptitle(f"{frame.frame_id or 'frame'}: {len(gt)} GT elements"
                  + (f", {len(preds)} predictions (score >= {score_threshold})" if predictions is not None else ""),

@@ -2,9 +2,12 @@
 
     python export/to_onnx.py CKPT [--config NAME|FILE] [--out DIR] [--opset N]
     python export/to_onnx.py --init random --seed 0 --config nuscenes_fusion --out DIR
+    python export/to_onnx.py CKPT --precision int8 [--calibration FRAMES_DIR] [--calibration-frames N]
 
-Exits non-zero when the export fails or PyTorch, TorchScript and ONNX Runtime disagree
-beyond 1e-4 on ``cls_logits`` / ``pts_norm`` or on any label.
+Exits non-zero when the export fails or PyTorch, TorchScript and ONNX Runtime (and OpenVINO
+where installed) disagree beyond 1e-4 on ``cls_logits`` / ``pts_norm`` or on any label.
+``--precision int8`` also writes ``DIR_int8``: the graph statically quantized (QDQ, int8
+per-channel weights) on calibration frames, its drift against fp32 in its manifest.
 """
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ import json
 import sys
 
 from admap.config.presets import PRESETS
-from admap.deploy.export import ExportError, export_model, worst_parity_error
+from admap.deploy.export import PRECISIONS, ExportError, export_model, worst_parity_error
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,16 +34,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parity-points", type=int, nargs="+", default=[60_000, 0],
                     help="point counts of the parity frames, 0 = the synthetic frame's whole cloud "
                          "(~260k points); must differ from --trace-points")
+    ap.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                    help="fp32 (default); int8 also writes OUT_int8, statically quantized (bf16: says why not)")
+    ap.add_argument("--calibration", help="int8: a directory of saved frames (python -m admap.data.synthetic "
+                    "layout) to calibrate on; default: synthetic frames")
+    ap.add_argument("--calibration-frames", type=int, default=8, help="int8: number of calibration frames (default 8)")
     args = ap.parse_args(argv)
     try:
         m = export_model(args.checkpoint, args.config, args.out, args.opset, args.init, args.seed,
-                         args.trace_points, tuple(args.parity_points))
+                         args.trace_points, tuple(args.parity_points), precision=args.precision,
+                         calibration=args.calibration, calibration_frames=args.calibration_frames)
     except ExportError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps({"out": str(args.out), "model_id": m["model_id"], "params": m["params"],
                       "gflops": m["gflops"], "parity_worst_max_abs_err": worst_parity_error(m),
-                      "export": m["export"]}, indent=1))
+                      "export": m["export"], **({"variants": m["variants"]} if "variants" in m else {})},
+                     indent=1))
     return 0
 
 

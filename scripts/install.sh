@@ -8,7 +8,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 . .venv/bin/activate
-if ! python -c "import admap, onnxruntime, fastapi, cv2, shapely, pytest, schemathesis" 2>/dev/null \
+if ! python -c "import admap, onnxruntime, fastapi, cv2, shapely, pytest, schemathesis, xdist, pyarrow, openvino" 2>/dev/null \
    || ! command -v ruff >/dev/null \
    || [ "$(python -c 'import torch; print(torch.__version__)' 2>/dev/null)" != "2.13.0+cpu" ]; then
   python -m pip install -q --upgrade pip

@@ -6,4 +6,6 @@ bash scripts/install.sh
 . .venv/bin/activate
 # lint first (pyproject.toml [tool.ruff]); golden fixtures: tests/fixtures/golden, or $ADMAP_SHARED/golden
 ruff check .
-exec python -m pytest -q "$@"
+# two pytest-xdist workers by test file (ADMAP_TEST_WORKERS=0: one process); each worker runs torch
+# on one thread, and the session's exported tiny models are made once and shared (tests/conftest.py)
+exec python -m pytest -q -n "${ADMAP_TEST_WORKERS:-2}" --dist loadfile "$@"

@@ -1,4 +1,4 @@
-"""``python -m serve --model DIR [--host 127.0.0.1] [--port 8000] [--backend ort|ts]``
+"""``python -m serve --model DIR [--host 127.0.0.1] [--port 8000] [--backend ort|ts|openvino]``
 
 Every option falls back to its ``ADMAP_*`` environment variable, then to the default
 (:mod:`serve.settings`). The bearer token is read from ``ADMAP_API_TOKEN`` only, never from
@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .settings import BACKENDS
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m serve", description=__doc__,
@@ -17,7 +19,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--model", dest="model_dir", help="exported model directory (ADMAP_MODEL_DIR)")
     ap.add_argument("--host", help="bind address (ADMAP_HOST, default 127.0.0.1; 0.0.0.0 to expose)")
     ap.add_argument("--port", type=int, help="port (ADMAP_PORT, default 8000)")
-    ap.add_argument("--backend", choices=["ort", "ts"], help="ONNX Runtime or TorchScript (ADMAP_BACKEND, default ort)")
+    ap.add_argument("--backend", choices=list(BACKENDS),
+                    help="ONNX Runtime, TorchScript or OpenVINO (ADMAP_BACKEND, default ort)")
     ap.add_argument("--threads", type=int, help="inference threads (ADMAP_THREADS, default: all cores)")
     ap.add_argument("--workers", type=int, help="decode/preprocess threads (ADMAP_WORKERS, default 2)")
     ap.add_argument("--max-queue", type=int, help="frames admitted at once, 503 beyond (ADMAP_MAX_QUEUE, default 8)")

@@ -2,13 +2,18 @@
 
     python -m serve.client FRAME_DIR [--url http://127.0.0.1:8000] [--token T]
                            [--score-threshold S] [--json OUT] [--timeout SEC]
+    python -m serve.client --nuscenes ROOT --info INFO.pkl (--sample TOKEN | --index I) [...]
+    python -m serve.client --av2 ROOT --info INFO.pkl (--sample TOKEN | --index I) [...]
 
 FRAME_DIR is the ``admap.data`` frame layout: ``<CAMERA>.jpg|.jpeg|.png`` (one per camera; the
 file stem is the part name), ``calibration.json`` and ``points.bin`` (raw little-endian
-float32, N x 5). One line per element: class, score, first and last point (metres, lidar
-frame). Standard library only. Exit status: 0 ok, 1 the server answered with an error,
-2 the frame directory is unusable or the server cannot be reached. The token may also come
-from ``ADMAP_API_TOKEN``.
+float32, N x 5). ``--nuscenes`` / ``--av2`` read the sample from an official info pickle with
+the readers of ``admap.data.nuscenes`` / ``admap.data.av2`` (multi-sweep lidar, calibration,
+padding as the official test pipeline) and post it with lossless PNG images. One line per
+element: class, score, first and last point (metres, lidar frame). Standard library only for
+frame directories. Exit status: 0 ok, 1 the server answered with an error, 2 the frame
+directory or dataset sample is unusable or the server cannot be reached. The token may also
+come from ``ADMAP_API_TOKEN``.
 """
 from __future__ import annotations
 
@@ -45,6 +50,28 @@ def frame_parts(frame_dir) -> list[tuple[str, str, str, bytes]]:
     pts = d / "points.bin"
     if pts.is_file():
         parts.append(("points", pts.name, "application/octet-stream", pts.read_bytes()))
+    return parts
+
+
+def dataset_parts(kind: str, root, info, sample: str | None = None, index: int | None = None,
+                  with_points: bool = True, image_format: str = "png") -> list[tuple[str, str, str, bytes]]:
+    """The parts of one sample of a nuScenes (``kind="nuscenes"``) or Argoverse 2 (``"av2"``)
+    info pickle: by token ``sample`` or position ``index``."""
+    from admap.data.frame import CALIBRATION_FILE, POINTS_FILE, encode_frame
+
+    if kind == "nuscenes":
+        from admap.data.nuscenes import NuScenesDataset as Dataset
+    elif kind == "av2":
+        from admap.data.av2 import AV2Dataset as Dataset
+    else:
+        raise ValueError(f"kind must be 'nuscenes' or 'av2', got {kind!r}")
+    frame = Dataset(root, info).frame(sample if sample is not None else int(index or 0), with_points=with_points)
+    files = encode_frame(frame, image_format)
+    parts = [(Path(n).stem, n, IMAGE_TYPES[Path(n).suffix.lower()], data) for n, data in files.items()
+             if Path(n).suffix.lower() in IMAGE_TYPES]
+    parts.append(("calibration", CALIBRATION_FILE, "application/json", files[CALIBRATION_FILE]))
+    if with_points:
+        parts.append(("points", POINTS_FILE, "application/octet-stream", files[POINTS_FILE]))
     return parts
 
 
@@ -92,15 +119,37 @@ def format_element(el: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m serve.client", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("frame_dir")
+    ap.add_argument("frame_dir", nargs="?", help="frame directory (or use --nuscenes / --av2)")
+    data = ap.add_mutually_exclusive_group()
+    data.add_argument("--nuscenes", metavar="ROOT", help="nuScenes data root (with --info and --sample/--index)")
+    data.add_argument("--av2", metavar="ROOT", help="Argoverse 2 data root (with --info and --sample/--index)")
+    ap.add_argument("--info", help="official info pickle of --nuscenes / --av2")
+    pick = ap.add_mutually_exclusive_group()
+    pick.add_argument("--sample", help="sample token in the info file")
+    pick.add_argument("--index", type=int, help="sample position in the info file (sorted by timestamp)")
+    ap.add_argument("--no-points", action="store_true", help="post no lidar points (camera-only models)")
     ap.add_argument("--url", default="http://127.0.0.1:8000")
     ap.add_argument("--token", default=os.environ.get("ADMAP_API_TOKEN"), help="bearer token (ADMAP_API_TOKEN)")
     ap.add_argument("--score-threshold", type=float, help="server default if not given")
     ap.add_argument("--json", dest="json_out", help="also write the whole response JSON here")
     ap.add_argument("--timeout", type=float, default=120.0, help="seconds (default 120)")
     args = ap.parse_args(argv)
+    root = args.nuscenes or args.av2
+    if root is None and args.frame_dir is None:
+        ap.error("give a FRAME_DIR, or --nuscenes / --av2 ROOT with --info")
+    if root is not None and (args.frame_dir is not None or args.info is None):
+        ap.error("--nuscenes / --av2 take --info INFO.pkl and --sample TOKEN or --index I, not a FRAME_DIR")
     try:
-        parts = frame_parts(args.frame_dir)
+        if root is None:
+            parts = frame_parts(args.frame_dir)
+        else:
+            from admap.data.frame import FrameError
+
+            try:
+                parts = dataset_parts("nuscenes" if args.nuscenes else "av2", root, args.info, args.sample,
+                                      args.index, with_points=not args.no_points)
+            except FrameError as exc:
+                raise FrameDirError(str(exc)) from None
     except (FrameDirError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

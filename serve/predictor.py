@@ -74,8 +74,11 @@ class Predictor:
             raise ModelDirError(f"{where}: inputs {self.model_dir.input_names} are not the deploy inputs {wanted}")
         if not {"scores", "labels", "pts"} <= set(self.model_dir.output_names):
             raise ModelDirError(f"{where}: outputs {self.model_dir.output_names} lack scores / labels / pts")
+        self.precision = str(m.get("precision", "fp32"))
         if settings.backend == "ts" and "torchscript" not in m:
-            raise ModelDirError(f"{where}: no TorchScript file listed; use --backend ort")
+            raise ModelDirError(f"{where}: no TorchScript file listed"
+                                + (f" (a {self.precision} directory holds only its ONNX graph)"
+                                   if self.precision != "fp32" else "") + "; use --backend ort")
         self.model_id = str(m.get("model_id") or f"admap_{self.cfg.name}")
         self.fusion = self.cfg.fusion
         self.expected_parts = self.camera_names + (CALIBRATION_PART, POINTS_PART)
@@ -86,7 +89,7 @@ class Predictor:
             onnxruntime.set_default_logger_severity(3)
             self.backend = open_backend(self.model_dir, settings.backend, settings.threads)
         except Exception as exc:  # noqa: BLE001 - whatever the loader raises becomes one line
-            key = "onnx" if settings.backend == "ort" else "torchscript"
+            key = "torchscript" if settings.backend == "ts" else "onnx"
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelDirError(f"{self.model_dir.path}: cannot load {m.get(key, {}).get('file')} with "
                                 f"backend {settings.backend!r} ({type(exc).__name__}: {first[:300]})") from None
@@ -245,7 +248,7 @@ class Predictor:
         m, cfg, s = self.manifest, self.cfg, self.settings
         return {
             "model_id": self.model_id, "config_name": m.get("config_name", cfg.name), "modality": cfg.modality,
-            "backend": self.backend_name, "class_names": list(self.class_names),
+            "backend": self.backend_name, "precision": self.precision, "class_names": list(self.class_names),
             "camera_names": list(self.camera_names), "inputs": m["inputs"], "outputs": m["outputs"],
             "preprocessing": m.get("preprocessing"),
             "image_size_rule": "source-size images are resized by image_scale; an H x W image by "
@@ -254,6 +257,8 @@ class Predictor:
             "network_image_size_hw": list(cfg.image_size),
             "map_range": m.get("map_range"), "point_cloud_range": m.get("point_cloud_range"),
             "weights": m.get("weights"), "versions": m.get("versions"), "warm_up_ms": self.warm_ms,
+            **({"quantization": {k: m["quantization"].get(k) for k in ("format", "calibration", "nodes_per_stage")},
+                "drift_vs_fp32": m.get("parity", {}).get("frames")} if "quantization" in m else {}),
             "request": {
                 "parts": {**{c: IMAGE_FORMAT for c in self.camera_names},
                           CALIBRATION_PART: "JSON, see calibration format",

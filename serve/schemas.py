@@ -12,8 +12,8 @@ class Element(BaseModel):
     class_: str = Field(alias="class", description="class name, e.g. divider, ped_crossing, boundary")
     label: int = Field(description="class index into the model's class_names")
     score: float = Field(description="sigmoid score in [0, 1]")
-    points: list[list[float]] = Field(description="polyline [[x, y], ...] in metres, lidar frame "
-                                                  "(x right, y forward), num_pts points")
+    points: list[list[float]] = Field(description="polyline [[x, y], ...] in metres, lidar frame (x right, "
+                                                  "y forward), num_pts points; [[x, y, z], ...] for 3-D models")
 
 
 class Timing(BaseModel):

@@ -10,7 +10,7 @@ import os
 from dataclasses import dataclass
 from collections.abc import Mapping
 
-BACKENDS = ("ort", "ts")
+BACKENDS = ("ort", "ts", "openvino")
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
 

@@ -8,7 +8,8 @@ from tests import REPO
 
 pytest_plugins = ["tests.serve.support"]
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# one thread per pytest-xdist worker (the workers share the cores), else up to two
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else max(1, min(2, os.cpu_count() or 1)))
 
 
 def _golden_root() -> Path:
@@ -28,27 +29,38 @@ def golden_root() -> Path:
     return GOLDEN
 
 
-def _export_tiny(config: str, out: Path, env_var: str) -> Path:
-    """Export a tiny preset with seeded random weights once per session.
+def _export_tiny(config: str, tmp_path_factory, env_var: str) -> Path:
+    """Export a tiny preset with seeded random weights once per test run.
 
-    ``env_var`` may point at an already exported directory to skip the export while developing.
+    Under pytest-xdist the workers share one export (the first one makes it under a file
+    lock, the others wait for it). ``env_var`` may point at an already exported directory to
+    skip the export while developing.
     """
     given = os.environ.get(env_var)
     if given:
         return Path(given)
+    from filelock import FileLock
+
     from admap.deploy.export import export_model
 
-    export_model(config=config, init="random", seed=0, out=out)
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    out = root / "models" / config
+    done = out.with_name(config + ".done")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(out) + ".lock"):
+        if not done.exists():
+            export_model(config=config, init="random", seed=0, out=out)
+            done.touch()
     return out
 
 
 @pytest.fixture(scope="session")
 def fusion_model(tmp_path_factory) -> Path:
-    return _export_tiny("tiny_fusion", tmp_path_factory.mktemp("models") / "tiny_fusion",
-                        "ADMAP_TEST_FUSION_DIR")
+    return _export_tiny("tiny_fusion", tmp_path_factory, "ADMAP_TEST_FUSION_DIR")
 
 
 @pytest.fixture(scope="session")
 def camera_model(tmp_path_factory) -> Path:
-    return _export_tiny("tiny_camera", tmp_path_factory.mktemp("models") / "tiny_camera",
-                        "ADMAP_TEST_CAMERA_DIR")
+    return _export_tiny("tiny_camera", tmp_path_factory, "ADMAP_TEST_CAMERA_DIR")

@@ -31,6 +31,18 @@ def summarize(samples: list[float]) -> dict:
             "fps": 1.0 / mean, "n": len(s)}
 
 
+VECTOR_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16",
+                "amx_tile", "amx_int8", "amx_bf16")
+
+
+def vector_extensions() -> list[str]:
+    """The CPU's vector extensions that matter for fp32 / int8 / bf16 inference (``/proc/cpuinfo``)."""
+    from admap.deploy.runtime import cpu_flags
+
+    flags = cpu_flags()
+    return [f for f in VECTOR_FLAGS if f in flags]
+
+
 def machine() -> dict:
     """CPU model, core count, vector extensions torch dispatches to, and versions."""
     import torch
@@ -49,4 +61,5 @@ def machine() -> dict:
     except (AttributeError, RuntimeError):
         capability = None
     return {"cpu": cpu, "cores": os.cpu_count(), "torch_cpu_capability": capability,
+            "vector_extensions": vector_extensions(),
             "python": platform.python_version(), "torch": torch.__version__}

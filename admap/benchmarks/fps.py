@@ -2,6 +2,7 @@
 
     python benchmarks/fps.py [--model DIR | --config NAME] [--backends torch,ts,ort,official]
                              [--warmup W] [--iters N] [--threads T] [--json OUT] [--plot OUT.png] [--quick]
+    python benchmarks/fps.py --model DIR --backends ort,ort-int8,openvino [--int8-model DIR_int8]
 
 Method (printed with the results):
 - one fixed realistic frame (a synthetic scene: six 1600x900 images, a 10-sweep lidar cloud);
@@ -14,11 +15,17 @@ Method (printed with the results):
   the frame twice (the shared process holds every backend at once);
 - the stage breakdown times the PyTorch eager deploy model with module hooks and counts each
   stage's FLOPs with torch's FLOP counter; the machine's fp32 GEMM rate is measured with a
-  large matmul in the same run, and floor = total GFLOP / GEMM rate.
+  large matmul in the same run, and floor = total GFLOP / GEMM rate;
+- the ONNX Runtime backends get a stage table of their own: ONNX Runtime's per-node profile
+  of a separate session (same options and threads), runs after the first summed per stage by
+  the module each node was exported from; "rest" is the run time no node accounts for.
 Backends: torch (eager, stripped deploy model), ts (exported TorchScript), ort (ONNX Runtime
 CPU, all graph optimisations, no busy-waiting between runs, which would take the cores from the
-backend timed next), official (full training structure in eval mode, all decoder
-stacks run as the research code does at inference).
+backend timed next), ort-int8 (the same on the statically quantized graph of DIR_int8, from
+export/to_onnx.py --precision int8), openvino (OpenVINO CPU plugin, fp32, on the same ONNX
+graph), official (full training structure in eval mode, all decoder stacks run as the
+research code does at inference). No ort-bf16: ONNX Runtime's CPU provider has no bf16
+Conv / MatMul kernels.
 """
 from __future__ import annotations
 
@@ -36,13 +43,13 @@ import numpy as np
 import torch
 
 import admap
-from admap.benchmarks.common import gemm_gflops, machine, summarize
+from admap.benchmarks.common import gemm_gflops, machine, summarize, vector_extensions
 from admap.config.presets import get_config
 from admap.config.resolve import resolve_config
 from admap.deploy.elements import elements_for
 from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.memory import peak_rss_mb, rss_mb
-from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
+from admap.deploy.runtime import EagerBackend, ModelDir, OpenVinoBackend, OrtBackend, TorchScriptBackend
 from admap.deploy.strip import official_backend, strip_for_deploy
 
 STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
@@ -52,6 +59,8 @@ STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
           ("sparse encoder", ("lidar_modal_extractor.backbone",)),
           ("fuser", ("pts_bbox_head.transformer.fuser",)),
           ("MPN", ("pts_bbox_head.neck",))]
+BACKEND_NAMES = ("torch", "ts", "ort", "ort-int8", "openvino", "official")
+ORT_BACKENDS = ("ort", "ort-int8")
 FLOP_KEYS = {"image backbone+FPN": ("ResNet", "FPN"), "DepthNet": ("LSSTransform.depth_net",),
              "LSS geometry+pooling": ("LSSTransform",), "sparse encoder": ("LidarBranch.backbone",),
              "fuser": ("ConvFuser",), "MPN": ("FastPN",), "decoder": ("MapTRDecoder",)}
@@ -87,20 +96,67 @@ def synthetic_frame(seed: int):
     return generate_frame(seed)
 
 
-def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int):
+def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int, int8: ModelDir | None = None):
     if backend == "torch":
         return EagerBackend(stripped, threads)
     if backend == "ts":
         return TorchScriptBackend(md, threads)
     if backend == "ort":
         return OrtBackend(md, threads, spin=False)  # backends interleave: no busy-waiting
+    if backend == "ort-int8":
+        return OrtBackend(int8, threads, spin=False)
+    if backend == "openvino":
+        return OpenVinoBackend(md, threads)
     return official_backend(model)
 
 
-def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path) -> float | None:
+def int8_dir(md: ModelDir, given: str | None) -> ModelDir | None:
+    """The int8 directory of a run: ``--int8-model``, else the one the fp32 manifest names,
+    else ``<DIR>_int8`` beside it; None where there is none."""
+    if given:
+        return ModelDir.open(given)
+    rel = md.manifest.get("variants", {}).get("int8", {}).get("dir")
+    for cand in ([md.path / rel] if rel else []) + [md.path.with_name(md.path.name + "_int8")]:
+        if (cand / "manifest.json").is_file():
+            return ModelDir.open(cand)
+    return None
+
+
+def ort_stage_breakdown(model: ModelDir, inputs: dict, threads: int, iters: int) -> list[dict]:
+    """Per-stage ms of an ONNX Runtime session from its per-node profile (runs after the
+    first), stages by the module each node came from (``admap.deploy.quantize.STAGES``)."""
+    import onnx
+
+    from admap.deploy.quantize import REST, STAGES, profile_stage, profile_stages
+
+    stages = profile_stages(onnx.load(str(model.file("onnx"))))
+    with tempfile.TemporaryDirectory(prefix="admap_prof_") as d:
+        backend = OrtBackend(model, threads, spin=False, profile=str(Path(d) / "ort"))
+        for _ in range(iters + 1):
+            backend.run(inputs)
+        events = json.loads(Path(backend.session.end_profiling()).read_text())
+    runs = sorted((e for e in events if e.get("cat") == "Session" and e.get("name") == "model_run"),
+                  key=lambda e: e["ts"])
+    if not runs:
+        return []
+    after = runs[0]["ts"] + runs[0]["dur"]
+    total_us = sum(e["dur"] for e in runs[1:])
+    times = {s: 0.0 for s, _ in STAGES} | {REST: 0.0}
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time") and e["ts"] >= after:
+            times[profile_stage(e["name"][: -len("_kernel_time")], stages)] += e["dur"]
+    times[REST] += total_us - sum(times.values())
+    n = max(1, len(runs) - 1)
+    return [{"stage": s, "ms": t / n / 1e3} for s, t in times.items()]
+
+
+def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path,
+              int8: ModelDir | None = None) -> float | None:
     """Peak RSS of a fresh process that loads only this backend and runs the frame twice."""
     cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend,
            "--probe", backend, "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
+    if int8 is not None:
+        cmd += ["--int8-model", str(int8.path)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     for line in reversed(res.stdout.splitlines()):
         if line.startswith("{"):
@@ -171,7 +227,9 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", help="exported model directory (from export/to_onnx.py)")
     ap.add_argument("--config", default=None, help="preset to export with random weights (default nuscenes_fusion)")
-    ap.add_argument("--backends", default="torch,ts,ort,official")
+    ap.add_argument("--backends", default="torch,ts,ort,official",
+                    help="comma-separated, of " + ", ".join(BACKEND_NAMES))
+    ap.add_argument("--int8-model", help="int8 directory for ort-int8 (default: the one beside --model)")
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -181,6 +239,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-rss-probe", action="store_true",
                     help="skip the per-backend peak-RSS probes (one fresh process per backend)")
+    ap.add_argument("--no-eager-stages", action="store_true",
+                    help="skip the PyTorch eager stage breakdown (the ONNX Runtime stage tables still run)")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-inputs", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -190,7 +250,10 @@ def main(argv=None) -> int:
     warmup = args.warmup if args.warmup is not None else (1 if args.quick else 2)
     iters = args.iters if args.iters is not None else (3 if args.quick else 8)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
-    unknown = set(backends) - {"torch", "ts", "ort", "official"}
+    unknown = set(backends) - set(BACKEND_NAMES)
+    if "ort-bf16" in unknown:
+        ap.error("ort-bf16 is not offered: ONNX Runtime's CPU provider has no bf16 Conv/MatMul kernels "
+                 f"(this CPU's vector extensions: {', '.join(vector_extensions()) or 'unknown'})")
     if unknown:
         ap.error(f"unknown backend(s) {sorted(unknown)}")
     torch.set_num_threads(args.threads)
@@ -210,7 +273,8 @@ def main(argv=None) -> int:
         from admap.deploy.export import export_model
 
         print(f"exporting {cfg.name} with random weights (seed {seed}) ...", flush=True)
-        export_model(config=cfg, init="random", seed=seed, out=Path(tmp.name) / cfg.name)
+        export_model(config=cfg, init="random", seed=seed, out=Path(tmp.name) / cfg.name,
+                     precision="int8" if "ort-int8" in backends else "fp32")
         tmp_dir = Path(tmp.name) / cfg.name
         md = ModelDir.open(tmp_dir)
     model = stripped = None
@@ -218,7 +282,10 @@ def main(argv=None) -> int:
         model = admap.build_model(cfg, seed=seed).eval()
         stripped = strip_for_deploy(model)[0]
     names = [s["name"] for s in md.manifest["inputs"]]
-    runners = {b: make_runner(b, md, model, stripped, names, args.threads) for b in backends}
+    int8 = int8_dir(md, args.int8_model) if "ort-int8" in backends else None
+    if "ort-int8" in backends and int8 is None:
+        ap.error(f"ort-int8: no int8 directory beside {md.path} (export with --precision int8, or --int8-model)")
+    runners = {b: make_runner(b, md, model, stripped, names, args.threads, int8) for b in backends}
 
     if args.probe:
         with np.load(args.probe_inputs) as z:
@@ -230,6 +297,7 @@ def main(argv=None) -> int:
     frame = synthetic_frame(args.seed)
     inputs = frame_inputs(frame, cfg).arrays
     print(f"threads: torch={torch.get_num_threads()} ort intra_op={args.threads} (same for all backends)")
+    print(f"CPU vector extensions: {', '.join(vector_extensions()) or 'unknown'}")
     model_t = {b: [] for b in runners}
     e2e_t = {b: [] for b in runners}
     with RssSampler() as rss:
@@ -254,18 +322,29 @@ def main(argv=None) -> int:
     if not args.no_rss_probe:
         with tempfile.TemporaryDirectory() as d:
             np.savez(Path(d) / "inputs.npz", **inputs)
-            probes = {b: rss_probe(b, md.path, args.threads, Path(d) / "inputs.npz") for b in runners}
+            probes = {b: rss_probe(b, md.path, args.threads, Path(d) / "inputs.npz", int8 if b == "ort-int8" else None)
+                      for b in runners}
+    ort_stages = {b: ort_stage_breakdown(int8 if b == "ort-int8" else md, inputs, args.threads, max(1, iters // 2))
+                  for b in backends if b in ORT_BACKENDS}
     gemm = gemm_gflops()
-    stages = stage_breakdown(stripped, inputs, max(1, iters // 2))
+    stages = [] if args.no_eager_stages else stage_breakdown(stripped, inputs, max(1, iters // 2))
     total_gf = sum(r["gflop"] for r in stages)
     floor_ms = total_gf / gemm * 1e3
     res = {"config": cfg.name, "weights": "random (seeded)" if md.manifest["weights"].get("init") == "random"
            else md.manifest["weights"], "warmup": warmup, "iters": iters, "threads": args.threads,
            "method": __doc__.split("Method (printed with the results):")[1].split("Backends:")[0].strip(),
-           "backends": {}, "gemm_gflops_per_s": gemm, "stages": stages, "total_gflop": total_gf,
+           "backends": {}, "gemm_gflops_per_s": gemm, "stages": stages, "ort_stages": ort_stages,
+           "total_gflop": total_gf,
            "floor_ms": floor_ms,
            "machine": {**machine(), "onnxruntime": __import__("onnxruntime").__version__,
                        "admap": admap.__version__}}
+    if int8 is not None:
+        res["int8_model"] = {"path": str(int8.path), "quantization": int8.manifest.get("quantization", {}).get(
+            "nodes_per_stage"), "drift": int8.manifest.get("parity", {}).get("frames")}
+    if "openvino" in backends:
+        import openvino
+
+        res["machine"]["openvino"] = openvino.__version__
     base = summarize(model_t["torch"])["mean_ms"] if "torch" in model_t else None
     for b in runners:
         mdl, e2e = summarize(model_t[b]), summarize(e2e_t[b])
@@ -286,6 +365,7 @@ def main(argv=None) -> int:
 def print_table(res: dict) -> None:
     print(f"\nADMap FPS harness: {res['config']} ({res['weights']}), batch size 1, "
           f"{res['iters']} timed runs after {res['warmup']} warm-up, {res['threads']} threads")
+    print(f"CPU: {res['machine']['cpu']}, vector extensions: {', '.join(res['machine']['vector_extensions'])}")
     print("Method: " + " ".join(res["method"].split()))
     hdr = (f"{'backend':<10}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}"
            f"{'e2e FPS':>9}{'peak RSS':>10}{'x torch':>9}")
@@ -295,13 +375,33 @@ def print_table(res: dict) -> None:
         ratio = f"{r['model_ratio_to_torch']:.2f}" if r["model_ratio_to_torch"] else "-"
         print(f"{b:<10}{m['mean_ms']:9.1f}{m['median_ms']:9.1f}{m['p90_ms']:9.1f}{m['p99_ms']:9.1f}"
               f"{m['fps']:8.2f}{e['mean_ms']:10.1f}{e['fps']:9.2f}{_mb(r['peak_rss_mb']):>10}{ratio:>9}")
-    print(f"\nstage breakdown (PyTorch eager deploy model); GEMM rate {res['gemm_gflops_per_s']:.1f} GFLOP/s")
+    print(f"\nstage breakdown (PyTorch eager deploy model); GEMM rate {res['gemm_gflops_per_s']:.1f} GFLOP/s"
+          + ("" if res["stages"] else ": skipped (--no-eager-stages)"))
     print(f"{'stage':<24}{'ms':>9}{'GFLOP':>9}{'GFLOP/s':>10}")
     for r in res["stages"]:
         print(f"{r['stage']:<24}{r['ms']:9.1f}{r['gflop']:9.2f}{r['gflops_per_s']:10.1f}")
     print(f"total {res['total_gflop']:.1f} GFLOP -> floor {res['floor_ms']:.1f} ms at the GEMM rate")
     for b, r in res["backends"].items():
-        print(f"  {b}: end-to-end / floor = {r['e2e_over_floor']:.2f}")
+        if r["e2e_over_floor"] is not None:
+            print(f"  {b}: end-to-end / floor = {r['e2e_over_floor']:.2f}")
+    tables = res.get("ort_stages") or {}
+    if tables:
+        names = list(tables)
+        print("\nstage breakdown (ONNX Runtime per-node profile), ms" + (", speedup vs ort" if "ort" in tables else ""))
+        print(f"{'stage':<24}" + "".join(f"{b:>10}" for b in names)
+              + "".join(f"{'x ' + b:>12}" for b in names if b != "ort" and "ort" in tables))
+        for i, row in enumerate(tables[names[0]]):
+            ms = [tables[b][i]["ms"] for b in names]
+            ratios = [tables["ort"][i]["ms"] / tables[b][i]["ms"] if tables[b][i]["ms"] > 0 else 0.0
+                      for b in names if b != "ort" and "ort" in tables]
+            print(f"{row['stage']:<24}" + "".join(f"{v:10.1f}" for v in ms) + "".join(f"{v:12.2f}" for v in ratios))
+    if "ort" in res["backends"]:
+        base = res["backends"]["ort"]
+        for b, r in res["backends"].items():
+            if b != "ort":
+                print(f"  {b} vs ort: model x{base['model']['mean_ms'] / r['model']['mean_ms']:.2f}, "
+                      f"end-to-end x{base['end_to_end']['mean_ms'] / r['end_to_end']['mean_ms']:.2f}, "
+                      f"peak RSS {_mb(r['peak_rss_mb'])} vs {_mb(base['peak_rss_mb'])}")
     if "official" in res["backends"] and "torch" in res["backends"]:
         o, t = res["backends"]["official"]["model"]["mean_ms"], res["backends"]["torch"]["model"]["mean_ms"]
         print(f"  stripped / official-style latency = {t / o:.2f}")

@@ -5,6 +5,8 @@ NUSCENES_CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT",
 AV2_CAMERAS = ("ring_front_center", "ring_front_right", "ring_front_left",
                "ring_rear_right", "ring_rear_left", "ring_side_right", "ring_side_left")
 MAP_CLASSES = ("divider", "ped_crossing", "boundary")
+# MapTRv2's "_w_centerline" configs add a fourth class
+MAP_CLASSES_CENTERLINE = MAP_CLASSES + ("centerline",)
 IMAGENET_MEAN = (123.675, 116.28, 103.53)
 IMAGENET_STD = (58.395, 57.12, 57.375)
 # deploy inputs in call order; camera-only models take all but ``points``

@@ -19,10 +19,10 @@ import json
 import math
 from dataclasses import dataclass
 
-from admap.config.constants import AV2_CAMERAS, IMAGENET_MEAN, IMAGENET_STD, MAP_CLASSES, NUSCENES_CAMERAS
+from admap.config.constants import (AV2_CAMERAS, IMAGENET_MEAN, IMAGENET_STD, MAP_CLASSES, MAP_CLASSES_CENTERLINE,
+                                    NUSCENES_CAMERAS)
 
 # the MapTRv2 "w_centerline" configs add a fourth class
-MAP_CLASSES_CENTERLINE = MAP_CLASSES + ("centerline",)
 DECODER_LAYERS = ("admap", "decoupled")
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from admap.config.constants import MAP_CLASSES
+from admap.config.constants import MAP_CLASSES_CENTERLINE
 from admap.config.constants import NUSCENES_CAMERAS as CAMERA_NAMES
 
 POINT_DIMS = 5
@@ -42,7 +42,8 @@ class FrameError(ValueError):
 
 @dataclass
 class MapElement:
-    """A map element polyline in the lidar frame (metres); ``score`` only for predictions."""
+    """A map element polyline in the lidar frame (metres), K x 2 (x, y) or K x 3 (x, y, z: the
+    AV2 3-D configs); ``score`` only for predictions."""
 
     cls: str
     points: np.ndarray
@@ -57,24 +58,24 @@ class MapElement:
     @classmethod
     def from_json(cls, obj: Mapping, where: str = "element") -> MapElement:
         if not isinstance(obj, Mapping) or "class" not in obj or "points" not in obj:
-            raise FrameError(where, 'expected an object {"class": str, "points": [[x, y], ...]}')
+            raise FrameError(where, 'expected an object {"class": str, "points": [[x, y(, z)], ...]}')
         score = obj.get("score")
         if score is not None and not (isinstance(score, (int, float)) and math.isfinite(score)):
             raise FrameError(f"{where}.score", f"expected a finite number, got {score!r}")
         try:
             pts = np.asarray(obj["points"], dtype=np.float64)
         except (TypeError, ValueError):
-            raise FrameError(f"{where}.points", "expected a list of [x, y] numbers") from None
+            raise FrameError(f"{where}.points", "expected a list of [x, y] or [x, y, z] numbers") from None
         el = cls(str(obj["class"]), pts, None if score is None else float(score))
         el.validate(where)
         return el
 
     def validate(self, where: str = "element") -> None:
-        if self.cls not in MAP_CLASSES:
-            raise FrameError(f"{where}.class", f"expected one of {list(MAP_CLASSES)}, got {self.cls!r}")
+        if self.cls not in MAP_CLASSES_CENTERLINE:
+            raise FrameError(f"{where}.class", f"expected one of {list(MAP_CLASSES_CENTERLINE)}, got {self.cls!r}")
         pts = np.asarray(self.points)
-        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
-            raise FrameError(f"{where}.points", f"expected K x 2 points with K >= 2, got shape {pts.shape}")
+        if pts.ndim != 2 or pts.shape[1] not in (2, 3) or pts.shape[0] < 2:
+            raise FrameError(f"{where}.points", f"expected K x 2 or K x 3 points with K >= 2, got shape {pts.shape}")
         if not np.isfinite(pts).all():
             raise FrameError(f"{where}.points", "contains NaN or inf")
 

@@ -13,6 +13,7 @@ any label; the check runs the runtime backends that the service runs.
 from __future__ import annotations
 
 import copy
+import importlib.util
 import json
 import platform
 import time
@@ -29,7 +30,7 @@ from admap.config.presets import PRESETS, ADMapConfig
 from admap.config.resolve import ConfigError, resolve_config
 from admap.deploy.frame_inputs import frame_inputs, resample_points
 from admap.deploy.memory import peak_rss_mb
-from admap.deploy.runtime import EagerBackend, OrtBackend, TorchScriptBackend, sha256_file
+from admap.deploy.runtime import EagerBackend, OpenVinoBackend, OrtBackend, TorchScriptBackend, cpu_flags, sha256_file
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.specs import input_specs, output_specs
 from admap.deploy.strip import (DeployModule, count_flops, official_backend, one2many_drop_effect,
@@ -45,10 +46,33 @@ MANIFEST = "manifest.json"
 TRITON_CONFIG = "config.pbtxt"
 STANDARD_DOMAINS = ("", "ai.onnx")
 DEFAULT_RANDOM_CONFIG = "nuscenes_fusion"
+PRECISIONS = ("fp32", "int8", "bf16")
 
 
 class ExportError(RuntimeError):
     """The export could not be made or did not prove equal to PyTorch."""
+
+
+def openvino_available() -> bool:
+    return importlib.util.find_spec("openvino") is not None
+
+
+def check_precision(precision: str, flags: set[str] | None = None) -> None:
+    """Raise :class:`ExportError` for a precision this export cannot make here.
+
+    bf16 is not a graph of its own: ONNX Runtime's CPU provider has no bf16 Conv / MatMul
+    kernels, so bf16 would be a runtime setting of the OpenVINO backend, and only on CPUs with
+    AVX-512 BF16 or AMX, where the fp32 graph is what to ship."""
+    if precision not in PRECISIONS:
+        raise ExportError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if precision == "bf16":
+        flags = cpu_flags() if flags is None else flags
+        have = sorted({"avx512_bf16", "amx_bf16"} & flags)
+        vec = sorted(f for f in flags if f.startswith(("avx", "amx")))
+        raise ExportError("bf16 is not offered: ONNX Runtime's CPU provider has no bf16 Conv/MatMul kernels "
+                          "and the graph stays fp32; " + (f"this CPU has {have}: serve the fp32 export with "
+                          "--backend openvino, which may run it in bf16" if have else
+                          f"this CPU has no AVX-512 BF16 / AMX (vector extensions: {vec or 'unknown'})"))
 
 
 def _log(msg: str) -> None:
@@ -205,9 +229,15 @@ def preprocessing_recipe(cfg: ADMapConfig) -> dict:
 
 def export_model(checkpoint: str | Path | None = None, config=None, out: str | Path = "model",
                  opset: int = 18, init: str | None = None, seed: int = 0,
-                 trace_points: int = 13_000, parity_points: tuple[int, ...] = (60_000, 0)) -> dict:
-    """Export, prove parity and write the model directory; returns the manifest."""
+                 trace_points: int = 13_000, parity_points: tuple[int, ...] = (60_000, 0),
+                 precision: str = "fp32", calibration: str | Path | None = None,
+                 calibration_frames: int = 8) -> dict:
+    """Export, prove parity and write the model directory; returns the manifest. With
+    ``precision="int8"`` the quantized directory is written beside it (calibrated on
+    ``calibration_frames`` synthetic frames or the frames under ``calibration``) and the
+    fp32 manifest names it under ``variants``."""
     t0 = time.perf_counter()
+    check_precision(precision)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if opset < 18:
@@ -243,6 +273,8 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     backends = {"torchscript": Recorded(TorchScriptBackend(out / TS_FILE, None, wrapper.input_names,
                                                            wrapper.output_names)),
                 "onnxruntime": Recorded(OrtBackend(out / ONNX_FILE))}
+    if openvino_available():
+        backends["openvino"] = Recorded(OpenVinoBackend(out / ONNX_FILE))
     figures = check_parity(reference, backends, frames)
     timings["parity_s"] = round(time.perf_counter() - t, 2)
     _log("stripped model and exported graph against the official inference of the full model")
@@ -300,8 +332,25 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     }
     if report is not None:
         manifest["checkpoint_report"] = report.summary()
+    if openvino_available():
+        import openvino
+
+        manifest["versions"]["openvino"] = openvino.__version__
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
     _log(f"done in {timings['total_s']} s, peak RSS {manifest['export']['peak_rss_mb']} MB -> {out}")
+    if precision == "int8":
+        from admap.deploy.quantize import QuantizeError, quantize_model_dir, worst_drift
+
+        del reference, backends, figures, official
+        try:
+            q = quantize_model_dir(out, calibration=calibration, calibration_frames_count=calibration_frames,
+                                   log=_log)
+        except QuantizeError as exc:
+            raise ExportError(f"int8: {exc}") from None
+        qdir = out.with_name(out.name + "_int8")
+        manifest["variants"] = {"int8": {"dir": f"../{qdir.name}", "model_id": q["model_id"],
+                                         "drift": worst_drift(q)}}
+        (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
     return manifest
 
 

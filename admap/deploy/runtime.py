@@ -1,4 +1,4 @@
-"""Runtime backends over an exported model directory: ONNX Runtime, TorchScript, eager.
+"""Runtime backends over an exported model directory: ONNX Runtime, OpenVINO, TorchScript, eager.
 
 Every backend takes the deploy inputs as a dict of numpy arrays (names and shapes of
 ``manifest['inputs']``) and returns the outputs as a dict of numpy arrays, so the service
@@ -84,33 +84,83 @@ def _threads(threads: int | None) -> int:
     return threads or int(os.environ.get("ADMAP_THREADS", 0)) or (os.cpu_count() or 1)
 
 
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``); empty where unknown."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _onnx_path(model: ModelDir | Path) -> Path:
+    return model.file("onnx") if isinstance(model, ModelDir) else Path(model)
+
+
 class OrtBackend:
     """ONNX Runtime, CPU provider, all graph optimisations on.
 
+    Memory: :data:`ORT_MEMORY_OPTIONS` (see there) are applied to every session.
     ``spin=False`` stops the intra-op threads from busy-waiting after a run, so that work
     done between runs (other backends timed side by side) gets the cores."""
 
     name = "ort"
 
-    def __init__(self, model: ModelDir | Path, threads: int | None = None, spin: bool = True):
+    def __init__(self, model: ModelDir | Path, threads: int | None = None, spin: bool = True,
+                 profile: str | None = None):
         """``model``: an opened model directory, or the path of an ONNX file (the exporter's
-        parity gate runs the graph before the directory has its manifest)."""
+        parity gate runs the graph before the directory has its manifest). ``profile``: a
+        file prefix for ONNX Runtime's per-node profile (the harness's stage table)."""
         import onnxruntime as ort
 
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.intra_op_num_threads = _threads(threads)
         so.inter_op_num_threads = 1
+        for key, value in ORT_MEMORY_OPTIONS.get("session", {}).items():
+            setattr(so, key, value)
+        for key, value in ORT_MEMORY_OPTIONS.get("config", {}).items():
+            so.add_session_config_entry(key, value)
         if not spin:
             so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        path = model.file("onnx") if isinstance(model, ModelDir) else Path(model)
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        if profile:
+            so.enable_profiling = True
+            so.profile_file_prefix = profile
+        self.session = ort.InferenceSession(str(_onnx_path(model)), so, providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = self.session.run(None, {k: np.ascontiguousarray(inputs[k]) for k in self.input_names})
         return dict(zip(self.output_names, out))
+
+
+class OpenVinoBackend:
+    """OpenVINO CPU plugin over the same ONNX graph (optional extra ``openvino``).
+
+    fp32 inference precision is asked for explicitly: on CPUs with AVX-512 BF16 / AMX the
+    plugin would otherwise run in bf16, which is a precision choice, not a backend one. One
+    stream, latency hint, ``threads`` inference threads."""
+
+    name = "openvino"
+
+    def __init__(self, model: ModelDir | Path, threads: int | None = None, precision: str = "f32"):
+        import openvino as ov
+
+        core = ov.Core()
+        config = {"INFERENCE_NUM_THREADS": _threads(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                  "INFERENCE_PRECISION_HINT": precision}
+        self.compiled = core.compile_model(core.read_model(str(_onnx_path(model))), "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.input_names = [p.get_any_name() for p in self.compiled.inputs]
+        self.output_names = [p.get_any_name() for p in self.compiled.outputs]
+
+    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        res = self.request.infer({k: np.ascontiguousarray(inputs[k]) for k in self.input_names})
+        return {name: np.array(res[port]) for name, port in zip(self.output_names, self.compiled.outputs)}
 
 
 class TorchBackend:
@@ -176,7 +226,13 @@ class EagerBackend(TorchBackend):
         return self.module(*args)
 
 
-BACKENDS = {"ort": OrtBackend, "ts": TorchScriptBackend}
+# Session settings of OrtBackend. The CPU arena is off: it keeps the largest activations of a
+# frame reserved for good on top of the memory-pattern block, the gigabyte by which ONNX
+# Runtime's peak RSS exceeded PyTorch's on nuscenes_fusion. Pre-packed weights stay on: they
+# cost next to nothing here and the int8 kernels need them for speed.
+ORT_MEMORY_OPTIONS = {"session": {"enable_cpu_mem_arena": False}, "config": {}}
+
+BACKENDS = {"ort": OrtBackend, "ts": TorchScriptBackend, "openvino": OpenVinoBackend}
 
 
 def open_backend(model_dir: str | Path | ModelDir, backend: str = "ort", threads: int | None = None):

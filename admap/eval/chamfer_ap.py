@@ -22,6 +22,11 @@ have GT only, but the number it *reports* (``NuscMap_chamfer/mAP``) averages the
 all classes, where a class without GT has AP 0. ``mAP`` here is the reported convention;
 ``mAP_classes_with_gt`` is the printed one.
 
+3-D elements (the AV2 3-D configs, points x, y, z): the buffer test of step 2 is planar (x, y),
+as GEOS buffers are, and the chamfer distances of step 3 use every coordinate (the reference
+takes ``cdist`` of the full point arrays); jitter is measured on the (x, y) projection. GT and
+predictions of one evaluation must have the same number of coordinates.
+
 Ties in score are broken by frame order, then element order (stable sort); the reference
 uses numpy's default unstable sort there.
 
@@ -42,7 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from admap.data.frame import MAP_CLASSES, FrameError, MapElement
+from admap.config.constants import MAP_CLASSES
+from admap.data.frame import FrameError, MapElement
 
 THRESHOLDS = (0.5, 1.0, 1.5)
 NUM_SAMPLE = 100
@@ -68,7 +74,7 @@ def resample_polyline(points, n: int = NUM_SAMPLE) -> np.ndarray:
     if cum[-1] <= 0:
         return np.repeat(p[:1], n, axis=0)
     t = np.linspace(0.0, cum[-1], n)
-    return np.stack([np.interp(t, cum, p[:, 0]), np.interp(t, cum, p[:, 1])], -1)
+    return np.stack([np.interp(t, cum, p[:, k]) for k in range(p.shape[1])], -1)
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -78,11 +84,13 @@ def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def chamfer_pairs(preds: np.ndarray, gts: np.ndarray, pairs: np.ndarray, chunk: int = 64) -> np.ndarray:
-    """Chamfer distances of (pred index, gt index) ``pairs`` of (·, n, 2) point sets."""
+    """Chamfer distances of (pred index, gt index) ``pairs`` of (·, n, D) point sets."""
     out = np.empty(len(pairs))
     for s in range(0, len(pairs), chunk):
         a, b = preds[pairs[s:s + chunk, 0]], gts[pairs[s:s + chunk, 1]]
         d2 = (a[:, :, None, 0] - b[:, None, :, 0]) ** 2 + (a[:, :, None, 1] - b[:, None, :, 1]) ** 2
+        for k in range(2, a.shape[-1]):
+            d2 += (a[:, :, None, k] - b[:, None, :, k]) ** 2
         # sqrt is monotone and correctly rounded: sqrt(min d^2) == min sqrt(d^2) bit for bit
         out[s:s + chunk] = (np.sqrt(d2.min(-1)).mean(-1) + np.sqrt(d2.min(-2)).mean(-1)) / 2
     return out
@@ -214,7 +222,7 @@ def buffer_pairs(preds: np.ndarray, gts: np.ndarray, distance: float = BUFFER_DI
 def distance_matrix(preds: np.ndarray, gts: np.ndarray, backend: str = "auto") -> np.ndarray:
     """(P, G) chamfer distances, ``inf`` where the buffers do not intersect."""
     cd = np.full((len(preds), len(gts)), np.inf)
-    pairs = buffer_pairs(preds, gts, backend=backend)
+    pairs = buffer_pairs(np.ascontiguousarray(preds[..., :2]), np.ascontiguousarray(gts[..., :2]), backend=backend)
     if len(pairs):
         cd[pairs[:, 0], pairs[:, 1]] = chamfer_pairs(preds, gts, pairs)
     return cd
@@ -287,10 +295,10 @@ def second_difference_energy(p: np.ndarray) -> float:
 
 @dataclass
 class _ClassFrame:
-    preds: np.ndarray   # (P, NUM_SAMPLE, 2)
+    preds: np.ndarray   # (P, NUM_SAMPLE, D)
     raw_preds: list
     scores: np.ndarray  # (P,)
-    gts: np.ndarray     # (G, NUM_SAMPLE, 2)
+    gts: np.ndarray     # (G, NUM_SAMPLE, D)
     raw_gts: list
 
 
@@ -298,16 +306,29 @@ def _sample_pred(points: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=np.float64) if len(points) == NUM_SAMPLE else resample_polyline(points)
 
 
-def _class_frame(preds: Sequence[MapElement], gts: Sequence[MapElement], cls: str) -> _ClassFrame:
+def _class_frame(preds: Sequence[MapElement], gts: Sequence[MapElement], cls: str, dims: int) -> _ClassFrame:
     p = [e for e in preds if e.cls == cls and len(e.points) >= 2]
     g = [e for e in gts if e.cls == cls]
-    empty = np.zeros((0, NUM_SAMPLE, 2))
+    empty = np.zeros((0, NUM_SAMPLE, dims))
     return _ClassFrame(
         preds=np.stack([_sample_pred(e.points) for e in p]) if p else empty,
         raw_preds=[np.asarray(e.points, dtype=np.float64) for e in p],
         scores=np.array([e.score for e in p], dtype=np.float64),
         gts=np.stack([resample_polyline(e.points) for e in g]) if g else empty,
         raw_gts=[np.asarray(e.points, dtype=np.float64) for e in g])
+
+
+def _point_dims(predictions: Mapping, ground_truth: Mapping) -> int:
+    """The one coordinate count (2 or 3) of every element; a mix is an error, not a guess."""
+    seen: dict[int, str] = {}
+    for what, frames in (("predictions", predictions), ("ground truth", ground_truth)):
+        for fid, elements in frames.items():
+            for e in elements:
+                seen.setdefault(np.asarray(e.points).shape[-1], f"{what} of frame {fid!r}")
+    if len(seen) > 1:
+        raise FrameError("points", "every element must have the same number of coordinates; found "
+                         + ", ".join(f"{d} in {where}" for d, where in sorted(seen.items())))
+    return next(iter(seen), 2)
 
 
 def _mean(values) -> float | None:
@@ -329,6 +350,7 @@ def evaluate(predictions: Mapping[str, Sequence[MapElement]], ground_truth: Mapp
         raise FrameError("frames", f"prediction and GT frame ids differ: missing predictions for "
                                    f"{missing[:5]}{'...' if len(missing) > 5 else ''}, predictions without GT "
                                    f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
+    dims = _point_dims(predictions, ground_truth)
     thresholds = [float(t) for t in thresholds]
     loosest = max(thresholds)
     ap, acd, jitter, counts = {}, {}, {}, {}
@@ -339,7 +361,7 @@ def evaluate(predictions: Mapping[str, Sequence[MapElement]], ground_truth: Mapp
         scores, num_gt, num_pred = [], 0, 0
         turn, energy, energy_gt = [], [], []
         for fid in ground_truth:
-            cf = _class_frame(predictions[fid], ground_truth[fid], cls)
+            cf = _class_frame(predictions[fid], ground_truth[fid], cls, dims)
             num_gt += len(cf.gts)
             num_pred += len(cf.scores)
             scores.append(cf.scores)
@@ -351,8 +373,8 @@ def evaluate(predictions: Mapping[str, Sequence[MapElement]], ground_truth: Mapp
                 if t == loosest:
                     for i, j in enumerate(m):
                         if j >= 0:
-                            pj = resample_polyline(cf.raw_preds[i], JITTER_POINTS)
-                            gj = resample_polyline(cf.raw_gts[j], JITTER_POINTS)
+                            pj = resample_polyline(cf.raw_preds[i][:, :2], JITTER_POINTS)
+                            gj = resample_polyline(cf.raw_gts[j][:, :2], JITTER_POINTS)
                             turn.append(mean_turning_deg(pj) - mean_turning_deg(gj))
                             energy.append(second_difference_energy(pj))
                             energy_gt.append(second_difference_energy(gj))

@@ -1,20 +1,34 @@
 """benchmarks/fps.py --quick runs end to end and writes every figure (schema, not speed)."""
+import importlib.util
 import json
 import subprocess
 import sys
 
+from admap.deploy.runtime import cpu_flags
 from tests import REPO
+
+
+HAVE_OPENVINO = importlib.util.find_spec("openvino") is not None
+BACKENDS = ["torch", "ts", "ort", "official"] + (["openvino"] if HAVE_OPENVINO else [])
 
 
 def test_fps_quick_json_schema(tmp_path, fusion_model):
     out, png = tmp_path / "fps.json", tmp_path / "fps.png"
     res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "fps.py"), "--quick", "--model", str(fusion_model),
-                          "--iters", "2", "--warmup", "1", "--json", str(out), "--plot", str(png)],
+                          "--iters", "2", "--warmup", "1", "--json", str(out), "--plot", str(png),
+                          "--backends", ",".join(BACKENDS)],
                          capture_output=True, text=True, timeout=1200, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads(out.read_text())
     assert r["config"] == "tiny_fusion" and r["iters"] == 2 and r["threads"] >= 1
-    assert set(r["backends"]) == {"torch", "ts", "ort", "official"}
+    assert set(r["backends"]) == set(BACKENDS)
+    assert "avx2" in r["machine"]["vector_extensions"] or "avx2" not in cpu_flags()
+    assert "CPU vector extensions" in res.stdout
+    ort_stages = {s["stage"]: s["ms"] for s in r["ort_stages"]["ort"]}
+    assert {"image backbone+FPN", "voxelization", "sparse encoder", "decoder", "head+decode (rest)"} <= set(ort_stages)
+    assert ort_stages["voxelization"] > 0 and ort_stages["image backbone+FPN"] > 0
+    # the profiled session's stages add up to its runs, close to the timed ORT runs
+    assert 0.3 < sum(ort_stages.values()) / r["backends"]["ort"]["model"]["mean_ms"] < 3
     for b in r["backends"].values():
         for kind in ("model", "end_to_end"):
             s = b[kind]

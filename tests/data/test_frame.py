@@ -196,8 +196,8 @@ def test_load_rejects_non_directory(tmp_path):
 
 def test_constants_agree_with_model_config():
     from admap.config import presets as config
-    from admap.data import frame
+    from admap import data
     from admap.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
-    assert frame.CAMERA_NAMES == config.NUSCENES_CAMERAS
-    assert frame.MAP_CLASSES == config.MAP_CLASSES
+    assert data.CAMERA_NAMES == config.NUSCENES_CAMERAS
+    assert data.MAP_CLASSES == config.MAP_CLASSES
     assert IMAGENET_MEAN == config.IMAGENET_MEAN and IMAGENET_STD == config.IMAGENET_STD

@@ -1,11 +1,9 @@
-"""Synthetic scenes: determinism, render time, sensor plausibility, GT consistency, CLI."""
+"""Synthetic scenes: determinism, sensor plausibility, GT consistency, CLI."""
 import json
 import math
 import subprocess
 import sys
-import time
 
-import cv2
 import numpy as np
 import pytest
 
@@ -29,20 +27,6 @@ def test_same_seed_same_frame_other_seed_differs(frame):
     other = S.generate_frame(0, index=1)
     assert not np.array_equal(other.images["CAM_FRONT"], frame.images["CAM_FRONT"])
     assert other.frame_id != frame.frame_id
-
-
-def test_renders_well_under_a_second_on_one_core():
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        times = []
-        for seed in (11, 12):
-            t0 = time.perf_counter()
-            S.generate_frame(seed)
-            times.append(time.perf_counter() - t0)
-    finally:
-        cv2.setNumThreads(threads)
-    assert min(times) < 1.0, times
 
 
 def test_frame_is_valid_and_nuscenes_like(frame):

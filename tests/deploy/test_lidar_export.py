@@ -1,4 +1,6 @@
-"""The whole lidar branch as one ONNX graph (dynamic point count) on stock onnxruntime CPU.
+"""The whole lidar branch as one ONNX graph (dynamic point count) on stock onnxruntime CPU, and
+on OpenVINO's CPU plugin where it is installed (it computes int64 in 32 bits and its sort does
+not keep the order of ties: the voxelizer must not depend on either).
 
 Built in the export formulation and exported once with 3000 points, then compared with eager
 PyTorch (the same weights switched to the eager formulation) on other point counts and on the
@@ -6,6 +8,7 @@ awkward cases: duplicate voxels, voxels over the point cap, more occupied voxels
 voxel cap, points out of range, non-finite points, no point in range, no point at all.
 """
 import copy
+import importlib.util
 
 import numpy as np
 import onnx
@@ -70,23 +73,30 @@ def exported(tmp_path_factory):
                       input_names=["points"], output_names=OUTPUTS,
                       dynamic_shapes={"points": {0: torch.export.Dim("num_points", min=0)}})
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    runtimes = {"ORT": lambda pts: session.run(OUTPUTS, {"points": pts})}
+    if importlib.util.find_spec("openvino"):
+        import openvino as ov
+
+        compiled = ov.Core().compile_model(str(path), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+        runtimes["OpenVINO"] = lambda pts: [np.array(v) for v in compiled({"points": pts}).values()]
     eager = set_exportable(copy.deepcopy(model), False)
     assert not any(m.exportable for m in eager.modules() if hasattr(m, "exportable"))
-    return eager, session, onnx.load(str(path))
+    return eager, runtimes, onnx.load(str(path))
 
 
 def compare(exported, points: np.ndarray) -> dict:
-    model, session, _ = exported
+    model, runtimes, _ = exported
     with torch.no_grad():
         ref = [t.numpy() for t in model(torch.from_numpy(points))]
-    got = session.run(OUTPUTS, {"points": points})
     errs = {}
-    for name, r, o in zip(OUTPUTS, ref, got):
-        assert o.shape == r.shape, f"{name}: ORT {o.shape} vs torch {r.shape}"
-        if np.issubdtype(r.dtype, np.integer):
-            np.testing.assert_array_equal(o, r, err_msg=name)
-        errs[name] = float(np.abs(o.astype(np.float64) - r).max()) if r.size else 0.0
-        assert errs[name] <= 1e-4, f"{name}: max abs err {errs[name]}"
+    for runtime, run in runtimes.items():
+        got = run(points)
+        for name, r, o in zip(OUTPUTS, ref, got):
+            assert o.shape == r.shape, f"{name}: {runtime} {o.shape} vs torch {r.shape}"
+            if np.issubdtype(r.dtype, np.integer):
+                np.testing.assert_array_equal(o, r, err_msg=f"{runtime} {name}")
+            err = errs[f"{runtime}.{name}"] = float(np.abs(o.astype(np.float64) - r).max()) if r.size else 0.0
+            assert err <= 1e-4, f"{runtime} {name}: max abs err {err}"
     print(f"N={len(points)} M={len(ref[1])}: " + ", ".join(f"{k} {v:.2e}" for k, v in errs.items()))
     return {"ref": ref, "errs": errs}
 
@@ -97,6 +107,7 @@ def test_graph_is_standard_onnx(exported):
     assert "MaxPool" in ops, "strided output sites of the export formulation"
     assert {op.domain for op in proto.opset_import} <= {"", "ai.onnx"}
     assert all(node.domain in ("", "ai.onnx") for node in proto.graph.node)
+    assert not ops & {"BitShift", "BitwiseOr", "BitwiseAnd"}, "no packed int64 sort keys"
     assert len(proto.graph.input) == 1
     assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param
 

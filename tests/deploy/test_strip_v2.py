@@ -3,6 +3,7 @@ path and MapTRv2's one-to-many queries go; ADMap's one-to-many queries stay (mea
 stripped model and the exported graph equal the official inference of the full model."""
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -132,6 +133,51 @@ def test_admapv2_export_manifest(admapv2_dir):
             errs = [v for k, v in row.items() if k.endswith(("cls_logits.max_abs_err", "pts_norm.max_abs_err"))]
             assert errs and max(errs) <= TOL
             assert all(v for k, v in row.items() if k.endswith("labels_identical"))
+    import importlib.util
+
+    extra = {"openvino"} if importlib.util.find_spec("openvino") else set()
     assert {k.split(".")[0] for k in st["official_inference_parity"]["frames"][0] if "." in k} == {
-        "torch_stripped", "torchscript", "onnxruntime"}
+        "torch_stripped", "torchscript", "onnxruntime", *extra}
     assert check_triton_entry(admapv2_dir) == []
+
+
+@pytest.fixture(scope="module")
+def maptrv2_3d_dir(tmp_path_factory):
+    """A tiny MapTRv2 with the AV2 3-D head (x, y, z points) and the centerline class."""
+    from admap.config.constants import MAP_CLASSES_CENTERLINE
+    from admap.config.presets import PRESETS
+    from admap.deploy.export import export_model
+
+    cfg = PRESETS["tiny_maptrv2"].replace(name="tiny_maptrv2_3d_centerline", code_size=3,
+                                         class_names=MAP_CLASSES_CENTERLINE)
+    out = tmp_path_factory.mktemp("models") / cfg.name
+    export_model(config=cfg.to_dict(), init="random", seed=0, out=out)
+    return out
+
+
+@pytest.mark.parametrize("model_dir", ["admapv2_dir", "maptrv2_3d_dir"])
+def test_v2_exports_are_served(model_dir, request, frames):
+    """The service's model side answers a frame with the exported graph, as the eager stripped
+    model decodes it (one-to-many rows, 3-D points and the fourth class included)."""
+    from admap.deploy.elements import elements_for
+    from serve.predictor import Predictor
+    from serve.settings import Settings
+
+    d = request.getfixturevalue(model_dir)
+    predictor = Predictor(Settings(model_dir=str(d), threads=1).check())
+    cfg = predictor.cfg
+    prepared = predictor.prepare({k: v for k, v in frames[1].items() if k != "gt.json"})
+    outputs, _ = predictor.infer(prepared.inputs)
+    answer = predictor.elements(outputs, 0.0)
+    assert len(answer) == cfg.max_num
+    assert all(len(e["points"]) == cfg.num_pts and all(len(p) == cfg.code_size for p in e["points"])
+               and e["class"] == cfg.class_names[e["label"]] for e in answer)
+    model = build_model(cfg.to_dict(), seed=0).eval()
+    stripped, _ = strip_for_deploy(model, exportable=False)
+    with torch.no_grad():
+        eager = stripped.forward_deploy(**{k: torch.from_numpy(v) for k, v in prepared.inputs.items()})
+    want = elements_for(cfg, eager)
+    assert [e["class"] for e in answer] == [w.cls for w in want]
+    got_pts = torch.tensor([e["points"] for e in answer], dtype=torch.float64)
+    want_pts = torch.tensor(np.stack([w.points for w in want]))
+    assert float((got_pts - want_pts).abs().max()) <= TOL + 1e-4  # answers are rounded to 0.1 mm

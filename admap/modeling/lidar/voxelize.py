@@ -19,11 +19,13 @@ Rules (identical to the official CUDA kernel and the intended CPU kernel):
 Two formulations of the same rules, chosen by the caller (``exportable``, which
 ``Voxelization`` takes when it is built), never from the tracing state:
 
-* export (``exportable=True``): one stable sort of the linear voxel keys followed by cumsums
-  and gathers: no Python loop over points or voxels, no scatter with duplicate indices, no
-  branch on tensor values, so it exports into one ONNX graph whose voxel count is data
-  dependent (``NonZero``); the stable sort is written so that any ONNX sort gives its order.
-  Plain torch ops, so it runs in eager mode too;
+* export (``exportable=True``): one sort of the linear voxel keys, then cumsums, gathers and
+  ``max_num_points`` min-reductions that pick each voxel's first points: no Python loop over
+  points or voxels, no branch on tensor values, so it exports into one ONNX graph whose voxel
+  count is data dependent (``NonZero``). It holds on any ONNX runtime: the order of tied keys
+  out of the sort does not matter, and every integer stays below 2**31 (linear keys below the
+  grid size, positions below the point count), so runtimes that compute int64 in 32 bits
+  (OpenVINO CPU) give the same voxels. Plain torch ops, so it runs in eager mode too;
 * eager (``exportable=False``): a shorter path in fewer passes (see ``_SortedVoxels``),
   used while the linear keys are exact in float32; larger grids take the export path with a
   native stable sort.
@@ -94,30 +96,57 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     key, keep = _export_keys(points, dims, voxel_size, point_cloud_range)
 
     idx = torch.nonzero(keep)[:, 0]
-    skey, spos = _stable_sort(key.index_select(0, idx), gx * gy * gz, exportable)
-    sorted_idx = idx.index_select(0, spos)
-
+    key = key.index_select(0, idx)
+    skey, spos = torch.sort(key) if exportable else torch.sort(key.to(torch.int32), stable=True)
+    skey = skey.long()
     is_start = skey != torch.cat([skey.new_full((1,), -1), skey])[:-1]
     is_end = torch.cat([is_start[1:], is_start.new_ones(1)])
     starts = torch.nonzero(is_start)[:, 0]
     sizes = torch.nonzero(is_end)[:, 0] - starts + 1
+    slots = _run_slots(spos, is_start, starts, sizes, max_num_points, exportable)
 
-    first = spos.index_select(0, starts)
+    first = slots[:, 0]
     is_first = torch.zeros_like(spos, dtype=torch.bool).index_fill(0, first, 1)
     rank = (torch.cumsum(is_first, 0) - 1).index_select(0, first)
     kept = _first_runs(rank, max_voxels, order)
 
-    kstart = starts.index_select(0, kept)
+    slots = slots.index_select(0, kept)
     num_points = torch.clamp(sizes.index_select(0, kept), max=max_num_points)
-    slot = kstart[:, None] + torch.arange(max_num_points, device=points.device)
-    used = slot < (kstart + num_points)[:, None]
-    src = sorted_idx.index_select(0, slot.clamp(max=sorted_idx.shape[0] - 1).reshape(-1)).reshape(slot.shape)
+    used = slots < idx.shape[0]
+    src = idx.index_select(0, slots.clamp(max=idx.shape[0] - 1).reshape(-1)).reshape(slots.shape)
     src = torch.where(used, src, torch.full_like(src, points.shape[0]))
     padded = torch.cat([points, points.new_zeros(1, points.shape[1])])
     voxels = padded.index_select(0, src.reshape(-1)).reshape(*src.shape, points.shape[1])
 
-    vkey = skey.index_select(0, kstart)
+    vkey = skey.index_select(0, starts.index_select(0, kept))
     return voxels, _key_coords(vkey, gy, gz), num_points
+
+
+def _run_slots(spos: Tensor, is_start: Tensor, starts: Tensor, sizes: Tensor, max_num_points: int,
+               exportable: bool) -> Tensor:
+    """(M, max_num_points) positions (among the kept points, i.e. in input order) of the first
+    points of each run of equal sorted keys, ascending; ``len(spos)`` marks an empty slot.
+
+    After a stable sort these are the leading entries of each run. The export formulation
+    must not rely on the order of ties (OpenVINO's TopK, for one, does not keep it), nor pack
+    key and position into one integer (that needs more than 32 bits): it takes the smallest
+    remaining position of every run, ``max_num_points`` times, by ``ScatterElements``
+    min-reductions over values below the point count.
+    """
+    n = spos.shape[0]
+    if not exportable:
+        slot = starts[:, None] + torch.arange(max_num_points, device=spos.device)
+        used = slot < (starts + sizes)[:, None]
+        pos = spos.index_select(0, slot.clamp(max=n - 1).reshape(-1)).reshape(slot.shape)
+        return torch.where(used, pos, torch.full_like(pos, n))
+    run = torch.cumsum(is_start.long(), 0) - 1
+    empty = torch.full_like(starts, n)
+    remaining, cols = spos, []
+    for _ in range(max_num_points):
+        smallest = empty.scatter_reduce(0, run, remaining, "amin", include_self=True)
+        cols.append(smallest)
+        remaining = torch.where(remaining == smallest.index_select(0, run), torch.full_like(remaining, n), remaining)
+    return torch.stack(cols, 1)
 
 
 class _SortedVoxels:
@@ -243,8 +272,10 @@ def _prepare(points: Tensor, voxel_size: Sequence[float], point_cloud_range: Seq
         raise ValueError(f"points must be (N, C>=3), got {tuple(points.shape)}")
     if order not in ("appearance", "grid"):
         raise ValueError(f"order must be 'appearance' or 'grid', got {order!r}")
-    eager = not exportable and math.prod(grid_size(point_cloud_range, voxel_size)) < 2**24
-    return points.float(), eager
+    cells = math.prod(grid_size(point_cloud_range, voxel_size))
+    if cells > 2**31:
+        raise ValueError(f"a voxel grid of {cells} cells has linear keys beyond 32 bits")
+    return points.float(), not exportable and cells < 2**24
 
 
 def _first_runs(rank: Tensor, max_voxels: int, order: str) -> Tensor:
@@ -271,22 +302,6 @@ def _slot_to_sorted(slots: Tensor, kstart: Tensor, max_num_points: int) -> Tenso
 def _iota(like: Tensor) -> Tensor:
     """0, 1, ..., len(like) - 1 as int64, with the length taken from a tensor (traceable)."""
     return torch.ones_like(like, dtype=torch.long).cumsum(0) - 1
-
-
-def _stable_sort(key: Tensor, key_bound: int, exportable: bool) -> tuple[Tensor, Tensor]:
-    """Sort non-negative keys < key_bound; ties keep input order. Returns (keys, positions).
-
-    The export formulation folds the position into the low bits of one int64 so that any
-    sort (ONNX TopK, stable or not) yields this order; the eager one uses a stable sort
-    directly.
-    """
-    if not exportable:
-        narrow = key.to(torch.int32) if key_bound <= 2**31 else key
-        skey, pos = torch.sort(narrow, stable=True)
-        return skey.long(), pos
-    shift = 63 - max(int(key_bound - 1).bit_length(), 1)
-    packed = torch.sort((key << shift) | _iota(key)).values
-    return packed >> shift, packed & ((1 << shift) - 1)
 
 
 def voxel_mean(voxels: Tensor, num_points: Tensor) -> Tensor:

@@ -241,3 +241,36 @@ def test_module_formulations_agree(order):
 def test_rejects_unknown_order():
     with pytest.raises(ValueError, match="order"):
         hard_voxelize(torch.zeros(10, 5), VOXEL, RANGE, 10, 100, order="random")
+
+
+@pytest.mark.parametrize("max_points,max_voxels", [(10, 120000), (3, 60)])
+def test_export_formulation_ignores_the_order_of_tied_keys(monkeypatch, max_points, max_voxels):
+    """The export formulation's sort may return tied keys in any order (OpenVINO's TopK does
+    not keep input order): with ties handed back in reverse input order it still keeps each
+    voxel's first points in input order and the first-appearing voxels."""
+    original = torch.sort
+
+    def reversed_ties(x, *args, stable=False, **kwargs):
+        if stable:
+            return original(x, *args, stable=True, **kwargs)
+        order = np.lexsort((-np.arange(len(x)), x.numpy()))
+        pos = torch.from_numpy(order)
+        return x.index_select(0, pos), pos
+
+    pts = clustered_cloud(21)
+    ref = loop_voxelize(pts, VOXEL, RANGE, max_points, max_voxels)
+    assert (ref[2] == max_points).sum() > 5, "voxels over the point cap"
+    monkeypatch.setattr(torch, "sort", reversed_ties)
+    for order in ("appearance", "grid"):
+        got = hard_voxelize(torch.from_numpy(pts), VOXEL, RANGE, max_points, max_voxels, order=order,
+                            exportable=True)
+        if order == "grid":
+            perm = np.lexsort(ref[1].T[::-1])
+            ref = tuple(r[perm] for r in ref)
+        for r, g in zip(ref, got):
+            np.testing.assert_array_equal(g.numpy(), r)
+
+
+def test_grid_beyond_32_bit_keys_is_refused():
+    with pytest.raises(ValueError, match="32 bits"):
+        hard_voxelize(torch.zeros(4, 5), [0.001, 0.001, 0.001], RANGE, 3, 10, exportable=True)
