@@ -6,6 +6,7 @@ bash scripts/install.sh
 . .venv/bin/activate
 # lint first (pyproject.toml [tool.ruff]); golden fixtures: tests/fixtures/golden, or $ADMAP_SHARED/golden
 ruff check .
-# two pytest-xdist workers by test file (ADMAP_TEST_WORKERS=0: one process); each worker runs torch
-# on one thread, and the session's exported tiny models are made once and shared (tests/conftest.py)
-exec python -m pytest -q -n "${ADMAP_TEST_WORKERS:-2}" --dist loadfile "$@"
+# two pytest-xdist workers by test file, longest files first (ADMAP_TEST_WORKERS=0: one process); each
+# worker runs torch on one thread; the shared tiny exports are made once per run, in the background
+# (tests/models.py, tests/conftest.py)
+exec python -m pytest -q -n "${ADMAP_TEST_WORKERS:-2}" --dist loadfile --no-loadscope-reorder "$@"

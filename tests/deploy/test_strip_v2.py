@@ -12,6 +12,8 @@ from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.strip import (DeployModule, OfficialInference, not_built, one2many_drop_effect,
                                 removed_params, strip_for_deploy)
 
+from tests.models import shared_export
+
 TOL = 1e-4
 _RUNS: dict = {}
 
@@ -98,13 +100,8 @@ def test_deploy_wrapper_of_stripped_maptrv2_runs_the_sliced_queries():
 
 
 @pytest.fixture(scope="module")
-def admapv2_dir(tmp_path_factory):
-    from admap.deploy.export import export_model
-
-    out = tmp_path_factory.mktemp("models") / "tiny_admapv2"
-    export_model(config="tiny_admapv2", init="random", seed=0, out=out, trace_points=9_000,
-                 parity_points=(20_000, 31_000))
-    return out
+def admapv2_dir():
+    return shared_export("tiny_admapv2")
 
 
 def test_admapv2_export_manifest(admapv2_dir):
@@ -142,17 +139,9 @@ def test_admapv2_export_manifest(admapv2_dir):
 
 
 @pytest.fixture(scope="module")
-def maptrv2_3d_dir(tmp_path_factory):
+def maptrv2_3d_dir():
     """A tiny MapTRv2 with the AV2 3-D head (x, y, z points) and the centerline class."""
-    from admap.config.constants import MAP_CLASSES_CENTERLINE
-    from admap.config.presets import PRESETS
-    from admap.deploy.export import export_model
-
-    cfg = PRESETS["tiny_maptrv2"].replace(name="tiny_maptrv2_3d_centerline", code_size=3,
-                                         class_names=MAP_CLASSES_CENTERLINE)
-    out = tmp_path_factory.mktemp("models") / cfg.name
-    export_model(config=cfg.to_dict(), init="random", seed=0, out=out)
-    return out
+    return shared_export("tiny_maptrv2_3d_centerline")
 
 
 @pytest.mark.parametrize("model_dir", ["admapv2_dir", "maptrv2_3d_dir"])
