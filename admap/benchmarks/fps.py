@@ -172,7 +172,10 @@ def stage_breakdown(model, inputs: dict, iters: int) -> list[dict]:
     args = {k: torch.from_numpy(v) for k, v in inputs.items()}
     modules = dict(model.named_modules())
     stack = model.pts_bbox_head.final_stack
-    stages = list(STAGES) + [(f"decoder stack {stack}", (f"pts_bbox_head.transformer.decoder.{stack}",))]
+    decoder = f"pts_bbox_head.transformer.decoder.{stack}"
+    if decoder not in modules:  # MapTRv2: one stack, no MPN
+        decoder = "pts_bbox_head.transformer.decoder"
+    stages = list(STAGES) + [(f"decoder stack {stack}", (decoder,))]
     times = {s: 0.0 for s, _ in stages}
     starts: dict[str, float] = {}
     handles = []
@@ -208,7 +211,8 @@ def stage_breakdown(model, inputs: dict, iters: int) -> list[dict]:
     flops[f"decoder stack {stack}"] = flops.pop("decoder")
     rows, accounted, accounted_flops = [], 0.0, 0
     for stage, _ in stages:
-        if stage in ("voxelization", "sparse encoder", "fuser") and not model.cfg.fusion:
+        if (stage in ("voxelization", "sparse encoder", "fuser") and not model.cfg.fusion
+                or stage == "MPN" and not model.cfg.use_mpn):
             continue
         ms = times[stage] / iters * 1e3
         gf = flops.get(stage, 0) / 1e9

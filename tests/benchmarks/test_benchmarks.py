@@ -67,3 +67,21 @@ def test_lidar_benchmark_json_schema(tmp_path):
     if "spconv" in r["rows"]["encoder"]:
         assert r["encoder_target_ms"] == 0.5 * r["rows"]["encoder"]["spconv"]["best"]
         assert r["encoder_target_matmul_fraction"] > 0
+
+
+def test_stage_breakdown_times_the_maptrv2_decoder():
+    """MapTRv2's single decoder stack (no MPN) is timed as a stage, not left in the rest."""
+    import torch
+
+    from admap import build_model
+    from admap.benchmarks.fps import stage_breakdown
+    from admap.deploy.sample_inputs import sample_inputs
+    from admap.deploy.strip import strip_for_deploy
+
+    model = build_model("tiny_maptrv2", seed=0).eval()
+    stripped, _ = strip_for_deploy(model, exportable=False)
+    inputs = {k: v.numpy() for k, v in sample_inputs(model.cfg, seed=1).items()}
+    with torch.no_grad():
+        rows = {r["stage"]: r for r in stage_breakdown(stripped, inputs, 1)}
+    assert "MPN" not in rows and "voxelization" not in rows
+    assert rows["decoder stack 0"]["ms"] > 0 and rows["decoder stack 0"]["gflop"] > 0
