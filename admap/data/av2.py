@@ -38,7 +38,7 @@ import numpy as np
 
 from admap.config.constants import AV2_CAMERAS
 from admap.data.frame import FrameError, SensorFrame, check_rigid, rigid_inverse
-from admap.data.nuscenes import array, field, load_infos, quaternion_matrix, read_image, resolve, rigid
+from admap.data.nuscenes import InfoSamples, array, field, load_infos, quaternion_matrix, read_image, resolve, rigid
 
 PAD_VALUE = 128
 LIDAR_COLUMNS = ("x", "y", "z", "intensity")
@@ -129,7 +129,7 @@ def log_infos(log_dir: Path, camera_names: Sequence[str] = AV2_CAMERAS,
     return samples
 
 
-class AV2Dataset:
+class AV2Dataset(InfoSamples):
     """The samples of one av2 info pickle under the av2 data root ``root`` (or, with ``infos``,
     of sample dicts made elsewhere, e.g. :meth:`from_logs`)."""
 
@@ -159,23 +159,6 @@ class AV2Dataset:
         logs = sorted(p for p in split_dir.iterdir() if (p / "sensors" / "lidar").is_dir())
         infos = [info for log in logs for info in log_infos(log, camera_names)]
         return cls(root, split_dir, camera_names=camera_names, infos=infos, **kwargs)
-
-    def __len__(self) -> int:
-        return len(self.infos)
-
-    @property
-    def tokens(self) -> list[str]:
-        return list(self._index)
-
-    def index(self, key: int | str) -> int:
-        """The position of sample ``key`` (an index or a sample token)."""
-        if isinstance(key, str):
-            if key not in self._index:
-                raise FrameError("sample", f"token {key!r} is not in {self.info_path}")
-            return self._index[key]
-        if not -len(self) <= int(key) < len(self):
-            raise FrameError("index", f"{key} is outside 0..{len(self) - 1} ({self.info_path})")
-        return int(key) % len(self)
 
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT)."""

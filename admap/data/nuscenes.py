@@ -248,7 +248,33 @@ def official_lidar2img(cam: Mapping) -> np.ndarray:
     return viewpad @ rt.T
 
 
-class NuScenesDataset:
+class InfoSamples:
+    """Samples of an info file by position or token (``infos``, ``_index``, ``info_path`` set by
+    the dataset readers)."""
+
+    infos: list
+    _index: dict[str, int]
+    info_path: Path
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+    @property
+    def tokens(self) -> list[str]:
+        return list(self._index)
+
+    def index(self, key: int | str) -> int:
+        """The position of sample ``key`` (an index or a sample token)."""
+        if isinstance(key, str):
+            if key not in self._index:
+                raise FrameError("sample", f"token {key!r} is not in {self.info_path}")
+            return self._index[key]
+        if not -len(self) <= int(key) < len(self):
+            raise FrameError("index", f"{key} is outside 0..{len(self) - 1} ({self.info_path})")
+        return int(key) % len(self)
+
+
+class NuScenesDataset(InfoSamples):
     """The samples of one info pickle under the nuScenes data root ``root``."""
 
     def __init__(self, root, info_path, camera_names: Sequence[str] = NUSCENES_CAMERAS,
@@ -268,23 +294,6 @@ class NuScenesDataset:
         self.sweeps_num = int(sweeps_num)
         self.camera2ego = camera2ego
         self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
-
-    def __len__(self) -> int:
-        return len(self.infos)
-
-    @property
-    def tokens(self) -> list[str]:
-        return list(self._index)
-
-    def index(self, key: int | str) -> int:
-        """The position of sample ``key`` (an index or a sample token)."""
-        if isinstance(key, str):
-            if key not in self._index:
-                raise FrameError("sample", f"token {key!r} is not in {self.info_path}")
-            return self._index[key]
-        if not -len(self) <= int(key) < len(self):
-            raise FrameError("index", f"{key} is outside 0..{len(self) - 1} ({self.info_path})")
-        return int(key) % len(self)
 
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT);
