@@ -141,13 +141,9 @@ class AV2Dataset(InfoSamples):
         self.info_path = Path(info_path)
         if infos is None:
             infos = load_infos(self.info_path, "samples")
-        for i, info in enumerate(infos):
-            field(info, "token", f"{self.info_path}: samples[{i}]")
-            field(info, "timestamp", f"{self.info_path}: samples[{i}]")
-        self.infos = sorted(infos, key=lambda e: e["timestamp"])[::max(1, int(load_interval))]
+        self._set_infos(infos, "samples", load_interval)
         self.camera_names = tuple(camera_names)
         self.pad = pad
-        self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
 
     @classmethod
     def from_logs(cls, root, split: str = "val", camera_names: Sequence[str] = AV2_CAMERAS,

@@ -256,6 +256,15 @@ class InfoSamples:
     _index: dict[str, int]
     info_path: Path
 
+    def _set_infos(self, infos: list, key: str, load_interval: int) -> None:
+        """Check each sample has a token and a timestamp, keep every ``load_interval``-th in
+        time order (as the official datasets do) and index them by token."""
+        for i, info in enumerate(infos):
+            field(info, "token", f"{self.info_path}: {key}[{i}]")
+            field(info, "timestamp", f"{self.info_path}: {key}[{i}]")
+        self.infos = sorted(infos, key=lambda e: e["timestamp"])[::max(1, int(load_interval))]
+        self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
+
     def __len__(self) -> int:
         return len(self.infos)
 
@@ -286,14 +295,10 @@ class NuScenesDataset(InfoSamples):
             raise FrameError("root", f"{self.root} is not a directory (the nuScenes data root)")
         self.info_path = Path(info_path)
         infos = load_infos(self.info_path, "infos")
-        for i, info in enumerate(infos):
-            field(info, "token", f"{self.info_path}: infos[{i}]")
-            field(info, "timestamp", f"{self.info_path}: infos[{i}]")
-        self.infos = sorted(infos, key=lambda e: e["timestamp"])[::max(1, int(load_interval))]
+        self._set_infos(infos, "infos", load_interval)
         self.camera_names = tuple(camera_names)
         self.sweeps_num = int(sweeps_num)
         self.camera2ego = camera2ego
-        self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
 
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT);
