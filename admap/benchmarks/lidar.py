@@ -49,6 +49,7 @@ import torch
 
 from admap.benchmarks.common import machine
 from admap.deploy.memory import PeakRSS
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.deploy.strip import set_exportable
 from admap.modeling import kernels
 from admap.modeling.lidar.branch import LidarBranch
@@ -370,11 +371,6 @@ class _EncoderStage(torch.nn.Module):
         return self.backbone(feats, coords, 1)
 
 
-def export(module, args, path, dyn):
-    torch.onnx.export(module, args, path, dynamo=True, opset_version=18,
-                      dynamic_shapes=dyn, verbose=False)
-
-
 def onnx_sessions(branch, points, feats, coords, threads, res) -> tuple:
     """Export voxelization and encoder (one graph each, dynamic point / voxel counts) of a
     copy of ``branch`` in the export formulation and open them on onnxruntime CPU."""
@@ -390,11 +386,11 @@ def onnx_sessions(branch, points, feats, coords, threads, res) -> tuple:
     exportable = set_exportable(copy.deepcopy(branch), True)
     with tempfile.TemporaryDirectory() as tmp:
         te = time.perf_counter()
-        export(_VoxelStage(exportable), (points,), f"{tmp}/vox.onnx",
-               {"points": {0: torch.export.Dim("n", min=0)}})
+        export_onnx_graph(_VoxelStage(exportable), (points,), f"{tmp}/vox.onnx",
+                          dynamic_shapes={"points": {0: torch.export.Dim("n", min=0)}})
         m = torch.export.Dim("m", min=0)
-        export(_EncoderStage(exportable.backbone), (feats, coords), f"{tmp}/enc.onnx",
-               {"feats": {0: m}, "coords": {0: m}})
+        export_onnx_graph(_EncoderStage(exportable.backbone), (feats, coords), f"{tmp}/enc.onnx",
+                          dynamic_shapes={"feats": {0: m}, "coords": {0: m}})
         res["onnx_export_s"] = time.perf_counter() - te
         vox = ort.InferenceSession(f"{tmp}/vox.onnx", opts, providers=["CPUExecutionProvider"])
         enc = ort.InferenceSession(f"{tmp}/enc.onnx", opts, providers=["CPUExecutionProvider"])

@@ -256,8 +256,11 @@ def _av2(name: str, modality: str) -> ADMapConfig:
         post_center_range=(-35.0, -20.0, -35.0, -20.0, 35.0, 20.0, 35.0, 20.0))
 
 
+# Test-sized models: a quarter-width ResNet-18 (mmdet's ``base_channels=16``) keeps every
+# tiny inference, export check and training step cheap on 2 CPU cores.
 _TINY = dict(
     source_image_size=(900, 1600), image_scale=0.16, image_size=padded_size((900, 1600), 0.16), resnet_depth=18,
+    resnet_base_channels=16,
     embed_dims=32, ffn_dims=64, num_decoder_layers=2, num_vec=10, num_pts=20,
     lss_voxel_size=(0.5, 0.5, 20.0), bev_h=60, bev_w=30,
     lidar_voxel_size=(0.5, 0.5, 0.2), sparse_shape=(60, 120, 41),
@@ -266,11 +269,10 @@ _TINY = dict(
     mpn_out_channels=(32, 64), mpn_layer_nums=(1, 1), max_num=10,
 )
 
-# The shipped demo model: tiny_fusion with a quarter-width ResNet-18 (mmdet's
-# ``base_channels=16``), 30 queries, and a finer lidar path (0.3 m voxels, one stride-2
-# stage: the lidar BEV has 0.6 m cells, where tiny_fusion's has 4 m); 1.4 M parameters,
+# The shipped demo model: tiny_fusion with 30 queries and a finer lidar path (0.3 m voxels, one
+# stride-2 stage: the lidar BEV has 0.6 m cells, where tiny_fusion's has 4 m); 1.4 M parameters,
 # trainable on 2 CPU cores and small enough (6 MB) to ship in the package.
-_DEMO = dict(_TINY, resnet_base_channels=16, num_vec=30, max_num=50, num_heads=4, dropout=0.0,
+_DEMO = dict(_TINY, num_vec=30, max_num=50, num_heads=4, dropout=0.0,
              lidar_voxel_size=(0.3, 0.3, 0.2), sparse_shape=(100, 200, 41), max_voxels=(16000, 20000),
              sparse_encoder_channels=((8, 8, 16), (16, 16)), sparse_encoder_paddings=((0, 0, 1), (0, 0)))
 

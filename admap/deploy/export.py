@@ -30,6 +30,7 @@ from admap.config.presets import PRESETS, ADMapConfig
 from admap.config.resolve import ConfigError, resolve_config
 from admap.deploy.frame_inputs import frame_inputs, resample_points
 from admap.deploy.memory import peak_rss_mb
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.deploy.runtime import EagerBackend, OpenVinoBackend, OrtBackend, TorchScriptBackend, cpu_flags, sha256_file
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.specs import input_specs, output_specs
@@ -131,11 +132,8 @@ def export_onnx(wrapper: DeployModule, example: dict, path: Path, opset: int) ->
     dynamic = {k: None for k in wrapper.input_names}
     if "points" in dynamic:
         dynamic["points"] = {0: torch.export.Dim("num_points", min=MIN_DEPLOY_POINTS, max=4_000_000)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(wrapper, _args(wrapper, example), str(path), dynamo=True, opset_version=opset,
-                          input_names=wrapper.input_names, output_names=wrapper.output_names,
-                          dynamic_shapes=dynamic, optimize=True, external_data=False, verbose=False)
+    export_onnx_graph(wrapper, _args(wrapper, example), path, opset=opset, input_names=wrapper.input_names,
+                      output_names=wrapper.output_names, dynamic_shapes=dynamic)
 
 
 def export_torchscript(wrapper: DeployModule, example: dict, path: Path) -> None:
@@ -304,7 +302,8 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
         "preprocessing": preprocessing_recipe(cfg),
         "point_cloud_range": list(cfg.lidar_range) if cfg.fusion else None, "map_range": list(cfg.pc_range),
         "weights": weights,
-        "onnx": {"file": ONNX_FILE, "opset": opset, "exporter": "torch.onnx.export(dynamo=True)",
+        "onnx": {"file": ONNX_FILE, "opset": opset,
+                 "exporter": "torch.onnx.export(dynamo=True), admap.deploy.onnx_export.optimize_graph",
                  "op_types": ops, "custom_op_libraries": []},
         "torchscript": {"file": TS_FILE, "method": "torch.jit.trace"},
         "triton": {"file": TRITON_CONFIG, "backend": "onnxruntime", "max_batch_size": 0,

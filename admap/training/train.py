@@ -329,7 +329,8 @@ def train(model, train_samples: Sequence[Sample], tc: TrainConfig, eval_samples:
     rng = np.random.default_rng(tc.seed)
     cfg = model.cfg
     criterion = MapCriterion.from_config(cfg, vddl_mode=tc.vddl_mode)
-    opt = torch.optim.AdamW(param_groups(model, tc.lr, tc.backbone_lr_mult), lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, tc.lr, tc.backbone_lr_mult), lr=tc.lr, weight_decay=tc.weight_decay,
+                            foreach=True)
     warmup = tc.warmup_steps()
     history: list[dict] = []
     model.train()

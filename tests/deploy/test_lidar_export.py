@@ -5,7 +5,9 @@ not keep the order of ties: the voxelizer must not depend on either).
 Built in the export formulation and exported once with 3000 points, then compared with eager
 PyTorch (the same weights switched to the eager formulation) on other point counts and on the
 awkward cases: duplicate voxels, voxels over the point cap, more occupied voxels than the
-voxel cap, points out of range, non-finite points, no point in range, no point at all.
+voxel cap, points out of range, non-finite points, no point in range, no point at all. The
+encoder has one strided stage (the export's graph grows with each); the four-stage encoder
+of the official configs is exported inside the tiny models (tests/deploy/test_export.py).
 """
 import copy
 import importlib.util
@@ -16,6 +18,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.deploy.strip import set_exportable
 from admap.modeling.lidar.branch import LidarBranch
 from admap.modeling.lidar.voxelize import hard_voxelize
@@ -24,8 +27,7 @@ CAP = 150
 VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
                 voxel_size=[0.15, 0.15, 0.2], max_voxels=[90000, CAP])
 BACKBONE = dict(in_channels=5, sparse_shape=[200, 400, 41], output_channels=8, base_channels=4,
-                encoder_channels=[[4, 4, 6], [6, 6, 8], [8, 8, 8], [8, 8]],
-                encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [1, 1, 0]], [0, 0]],
+                encoder_channels=[[4, 4, 6], [6, 6]], encoder_paddings=[[0, 0, 1], [0, 0]],
                 block_type="basicblock")
 OUTPUTS = ["voxels", "coors", "num_points", "lidar_bev"]
 
@@ -69,8 +71,7 @@ def exported(tmp_path_factory):
     model = Exported(branch).eval()
     path = tmp_path_factory.mktemp("onnx") / "lidar_branch.onnx"
     example = torch.from_numpy(cloud(0, 3000))
-    torch.onnx.export(model, (example,), str(path), dynamo=True, opset_version=18,
-                      input_names=["points"], output_names=OUTPUTS,
+    export_onnx_graph(model, (example,), path, input_names=["points"], output_names=OUTPUTS,
                       dynamic_shapes={"points": {0: torch.export.Dim("num_points", min=0)}})
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     runtimes = {"ORT": lambda pts: session.run(OUTPUTS, {"points": pts})}
@@ -149,4 +150,4 @@ def test_parity_non_finite_points(exported):
 def test_parity_empty_bev(exported, points):
     res = compare(exported, points)
     voxels, coors, num_points, bev = res["ref"]
-    assert voxels.shape == (0, 10, 5) and bev.shape == (1, 16, 25, 50) and not bev.any()
+    assert voxels.shape == (0, 10, 5) and bev.shape == (1, 80, 100, 200) and not bev.any()

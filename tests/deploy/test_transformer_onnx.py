@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.modeling.transformer.attention import MultiheadAttention
 from tests.modeling.transformer.test_head import tiny_head
 
@@ -40,10 +41,7 @@ def test_head_forward_deploy_dynamo_onnx_matches_torch(tmp_path):
     torch.manual_seed(2)
     bev = torch.randn(1, head.embed_dims, head.bev_h, head.bev_w)
     path = tmp_path / "head.onnx"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model, (bev,), str(path), dynamo=True, opset_version=18,
-                          input_names=["bev"], verbose=False)
+    export_onnx_graph(model, (bev,), path, input_names=["bev"])
     graph = onnx.load(str(path)).graph
     ops = {n.op_type for n in graph.node}
     assert "GridSample" in ops and "TopK" in ops

@@ -2,10 +2,11 @@
 
 Exercises the whole training path (targets, permutation-aware matching of lines and a
 polygon, every loss with VDDL in paper mode, all MPN stacks, AdamW schedule, BN
-recalibration, deploy-path decoding, chamfer-AP evaluation). Two cameras (front, back) keep
-the image branch cheap; one would not do: the DepthNet's camera BatchNorm1d needs more than
-one camera per batch in training. Passes after ~300 steps (~1-2 min on one core); at most
-600 steps. Runs single-threaded: two busy cores make OpenMP barriers stall.
+recalibration, deploy-path decoding, chamfer-AP evaluation). Two cameras (front, back) at a
+tenth of the source resolution keep the image branch cheap; one camera would not do: the
+DepthNet's camera BatchNorm1d needs more than one camera per batch in training. Passes after
+about 300 steps (model seeds 0 and 1); at most 600. Runs single-threaded: two busy cores
+make OpenMP barriers stall.
 """
 import pytest
 import torch
@@ -38,7 +39,7 @@ def test_overfit_two_frames(one_thread):
     assert classes == set(CFG.class_names)
     assert any(bool(s.targets.closed.any()) for s in samples)
 
-    tc = TrainConfig(steps=MAX_STEPS, lr=1e-3, warmup=20, seed=0, vddl_mode="paper", eval_every=50,
+    tc = TrainConfig(steps=MAX_STEPS, lr=1e-3, warmup=20, seed=0, vddl_mode="paper", eval_every=25,
                      precise_bn=len(samples))
     model = build_model(CFG, seed=0)
     assert summary(evaluate_model(model, samples))["AP_thr"]["1.5"] < 0.2

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.modeling.camera.depthnet import DepthNet
 from admap.modeling.camera.lss import LSSTransform, bev_pool_sum, grid_params, voxel_cells
 
@@ -188,7 +189,7 @@ def test_lss_onnx_export_parity(tmp_path):
     assert kept.sum() > 2 * n_cells, "test needs many points per cell"
 
     path = tmp_path / "lss.onnx"
-    torch.onnx.export(wrapped, args, dynamo=True, opset_version=18).save(str(path))
+    export_onnx_graph(wrapped, args, path)
     graph = onnx.load(str(path)).graph
     scatters = [n for n in graph.node if n.op_type.startswith("Scatter")]
     assert scatters and all(

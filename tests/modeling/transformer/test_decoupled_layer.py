@@ -1,13 +1,13 @@
 """MapTRv2 decoupled decoder layer: official keys, one2one/one2many mask, stack, ONNX export."""
 import ast
 import json
-import warnings
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from admap.deploy.onnx_export import export_onnx_graph
 from admap.golden import Fixture
 from admap.config.translate import DECOUPLED_LAYER, decoder_kwargs
 from admap.modeling.transformer.decoder import DecoderLayer, MapTRDecoder
@@ -183,10 +183,8 @@ def test_decoupled_layer_dynamo_onnx_matches_torch(tmp_path):
     model = _Layer(_layer()).eval()
     q, pos, value, ref, _ = _inputs()
     path = tmp_path / "decoupled_layer.onnx"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model, (q, pos, value, ref), str(path), dynamo=True, opset_version=18,
-                          input_names=["query", "query_pos", "value", "reference_points"])
+    export_onnx_graph(model, (q, pos, value, ref), path,
+                      input_names=["query", "query_pos", "value", "reference_points"])
     ops = {n.op_type for n in onnx.load(str(path)).graph.node}
     assert "GridSample" in ops
     assert not ops & {"If", "Loop", "Scan", "NonZero"}, ops
