@@ -12,7 +12,8 @@ Method (printed with the results):
   "end-to-end" = preprocessing of the raw frame + model + conversion to map elements;
   nothing is skipped or double counted: exactly N samples per backend;
 - peak RSS per backend is measured in a fresh process that loads only that backend and runs
-  the frame twice (the shared process holds every backend at once);
+  the frame twice (the shared process holds every backend at once); the ONNX Runtime and
+  OpenVINO processes do not load torch, as the service that runs them does not;
 - the stage breakdown times the PyTorch eager deploy model with module hooks and counts each
   stage's FLOPs with torch's FLOP counter; the machine's fp32 GEMM rate is measured with a
   large matmul in the same run, and floor = total GFLOP / GEMM rate;
@@ -44,6 +45,7 @@ import torch
 
 import admap
 from admap.benchmarks.common import gemm_gflops, machine, summarize, vector_extensions
+from admap.benchmarks.rss_probe import PROBED
 from admap.config.presets import get_config
 from admap.config.resolve import resolve_config
 from admap.deploy.elements import elements_for
@@ -152,11 +154,16 @@ def ort_stage_breakdown(model: ModelDir, inputs: dict, threads: int, iters: int)
 
 def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path,
               int8: ModelDir | None = None) -> float | None:
-    """Peak RSS of a fresh process that loads only this backend and runs the frame twice."""
-    cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend,
-           "--probe", backend, "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
-    if int8 is not None:
-        cmd += ["--int8-model", str(int8.path)]
+    """Peak RSS of a fresh process that loads only this backend and runs the frame twice: the
+    runtime backends through :mod:`admap.benchmarks.rss_probe` (no torch where the backend
+    needs none), the eager ones through this module (they build the model)."""
+    if backend in PROBED:
+        model = int8.path if backend == "ort-int8" else model_dir
+        cmd = [sys.executable, "-m", "admap.benchmarks.rss_probe", "--backend", backend, "--model", str(model),
+               "--inputs", str(inputs_npz), "--threads", str(threads)]
+    else:
+        cmd = [sys.executable, "-m", "admap.benchmarks.fps", "--model", str(model_dir), "--backends", backend,
+               "--probe", backend, "--probe-inputs", str(inputs_npz), "--threads", str(threads)]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     for line in reversed(res.stdout.splitlines()):
         if line.startswith("{"):

@@ -1,7 +1,8 @@
 """Export library: a checkpoint (or seeded random weights) -> a deployable model directory.
 
 The directory holds one standard-op ONNX graph from sensor inputs to decoded map elements
-(``1/model.onnx``, voxelization and sparse encoder included, dynamic point count), a
+(``1/model.onnx``, voxelization and sparse encoder included, dynamic point count; its
+weights in ``1/model.onnx.data``, which ONNX Runtime maps rather than copies), a
 TorchScript module (``model.ts``, runs with only torch installed), ``manifest.json``
 (inputs, preprocessing, parity figures, hashes, what was stripped) and a Triton
 ``config.pbtxt`` (the directory is a Triton model-repository entry for its onnxruntime
@@ -42,6 +43,7 @@ from admap.modeling.model import build_model
 
 PARITY_TOL = 1e-4
 ONNX_FILE = "1/model.onnx"
+ONNX_DATA_FILE = "1/model.onnx.data"
 TS_FILE = "model.ts"
 MANIFEST = "manifest.json"
 TRITON_CONFIG = "config.pbtxt"
@@ -133,7 +135,7 @@ def export_onnx(wrapper: DeployModule, example: dict, path: Path, opset: int) ->
     if "points" in dynamic:
         dynamic["points"] = {0: torch.export.Dim("num_points", min=MIN_DEPLOY_POINTS, max=4_000_000)}
     export_onnx_graph(wrapper, _args(wrapper, example), path, opset=opset, input_names=wrapper.input_names,
-                      output_names=wrapper.output_names, dynamic_shapes=dynamic)
+                      output_names=wrapper.output_names, dynamic_shapes=dynamic, external_data=True)
 
 
 def export_torchscript(wrapper: DeployModule, example: dict, path: Path) -> None:
@@ -141,6 +143,14 @@ def export_torchscript(wrapper: DeployModule, example: dict, path: Path) -> None
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(wrapper, _args(wrapper, example), check_trace=False, strict=False)
     traced.save(str(path))
+
+
+def graph_id(files: dict) -> str:
+    """12 hex digits naming the graph and its weights (both files' hashes)."""
+    import hashlib
+
+    both = files[ONNX_FILE]["sha256"] + files[ONNX_DATA_FILE]["sha256"]
+    return hashlib.sha256(both.encode()).hexdigest()[:12]
 
 
 def onnx_op_types(path: Path) -> tuple[list[str], list[str]]:
@@ -289,20 +299,20 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     import onnxruntime
 
     files = {f: {"sha256": sha256_file(out / f), "bytes": (out / f).stat().st_size}
-             for f in (ONNX_FILE, TS_FILE, TRITON_CONFIG)}
+             for f in (ONNX_FILE, ONNX_DATA_FILE, TS_FILE, TRITON_CONFIG)}
     n_params = sum(p.numel() for p in stripped.parameters())
     n_full = sum(p.numel() for p in model.parameters())
     timings["total_s"] = round(time.perf_counter() - t0, 2)
     model_name = f"admap_{cfg.name}".replace("-", "_")
     manifest = {
-        "format": "admap-model", "format_version": 1, "model_id": f"{model_name}-{files[ONNX_FILE]['sha256'][:12]}",
+        "format": "admap-model", "format_version": 1, "model_id": f"{model_name}-{graph_id(files)}",
         "config_name": cfg.name, "config": cfg.to_dict(), "modality": cfg.modality,
         "class_names": list(cfg.class_names), "camera_names": list(cfg.camera_names),
         "inputs": [s.to_dict() for s in input_specs(cfg)], "outputs": [s.to_dict() for s in output_specs(cfg)],
         "preprocessing": preprocessing_recipe(cfg),
         "point_cloud_range": list(cfg.lidar_range) if cfg.fusion else None, "map_range": list(cfg.pc_range),
         "weights": weights,
-        "onnx": {"file": ONNX_FILE, "opset": opset,
+        "onnx": {"file": ONNX_FILE, "external_data": ONNX_DATA_FILE, "opset": opset,
                  "exporter": "torch.onnx.export(dynamo=True), admap.deploy.onnx_export.optimize_graph",
                  "op_types": ops, "custom_op_libraries": []},
         "torchscript": {"file": TS_FILE, "method": "torch.jit.trace"},

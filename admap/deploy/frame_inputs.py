@@ -24,6 +24,7 @@ from admap.config.constants import MIN_DEPLOY_POINTS
 from admap.config.presets import ADMapConfig
 from admap.data.frame import FrameError, SensorFrame
 from admap.data.preprocess import preprocess
+from admap.deploy.specs import validate_arrays
 
 CAMERA_KEYS = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix")
 
@@ -101,17 +102,6 @@ def frame_inputs(frame: SensorFrame, cfg: ADMapConfig, validate: bool = True) ->
     if validate:
         validate_arrays(cfg, out)
     return result
-
-
-def validate_arrays(cfg: ADMapConfig, arrays: dict[str, np.ndarray]) -> None:
-    """:func:`admap.deploy.specs.validate_inputs` on numpy arrays."""
-    import torch
-
-    from admap.deploy.specs import validate_inputs
-
-    t = {k: torch.from_numpy(v) for k, v in arrays.items()}
-    validate_inputs(cfg, t["img"], t["camera2ego"], t["camera_intrinsics"], t["img_aug_matrix"],
-                    t["lidar2ego"], t.get("points"))
 
 
 def resample_points(arrays: dict[str, np.ndarray], num_points: int, seed: int) -> dict[str, np.ndarray]:

@@ -55,9 +55,10 @@ def optimize_graph(model) -> None:
 
 def export_onnx_graph(module: torch.nn.Module, args: tuple, path: str | Path, *, opset: int = 18,
                       input_names=None, output_names=None, dynamic_shapes=None,
-                      optimize: bool = True):
-    """Dynamo export of ``module(*args)`` to ``path`` (one file, no external data); returns the
-    ``ONNXProgram``."""
+                      optimize: bool = True, external_data: bool = False):
+    """Dynamo export of ``module(*args)`` to ``path``; returns the ``ONNXProgram``. With
+    ``external_data`` the weights go to ``<path>.data`` beside it (page-aligned: ONNX Runtime
+    maps them instead of copying them out of the parsed graph)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(module, args, None, dynamo=True, opset_version=opset,
@@ -65,5 +66,5 @@ def export_onnx_graph(module: torch.nn.Module, args: tuple, path: str | Path, *,
                                     dynamic_shapes=dynamic_shapes, optimize=False, verbose=False)
         if optimize:
             optimize_graph(program.model)
-        program.save(str(path), external_data=False)
+        program.save(str(path), external_data=external_data)
     return program

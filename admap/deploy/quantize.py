@@ -307,7 +307,8 @@ def quantize_model_dir(model_dir: str | Path, out: str | Path | None = None, cal
         "precision": "int8",
         "model_id": f"{md.manifest.get('model_id', 'admap').rsplit('-', 1)[0]}_int8-{files[ONNX_FILE]['sha256'][:12]}",
         "files": files,
-        "onnx": {**md.manifest["onnx"], "file": ONNX_FILE, "op_types": op_types},
+        "onnx": {**{k: v for k, v in md.manifest["onnx"].items() if k != "external_data"}, "file": ONNX_FILE,
+                 "op_types": op_types},
         "triton": {**md.manifest.get("triton", {}), "file": TRITON_CONFIG, "model_name": out.resolve().name},
         "quantization": {
             "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__})",

@@ -6,9 +6,10 @@ Validation runs in Python before the graph (never inside it) and raises
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
-import torch
+import numpy as np
 
 from admap.config.constants import OUTPUT_NAMES, deploy_input_names
 from admap.config.presets import ADMapConfig
@@ -65,65 +66,93 @@ def output_specs(cfg: ADMapConfig) -> list[TensorSpec]:
 
 
 _RIGID_TOL = 1e-3
+_EAGER_ARGS = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points")
 
 
-def _check(name: str, t, shape: tuple, allow_3x3: bool = False) -> torch.Tensor:
-    if not isinstance(t, torch.Tensor):
-        raise InputError(name, f"expected a torch.Tensor, got {type(t).__name__}")
-    if t.dtype != torch.float32:
-        raise InputError(name, f"expected dtype float32, got {str(t.dtype).replace('torch.', '')}")
+def _numpy_array(name: str, a) -> np.ndarray:
+    if not isinstance(a, np.ndarray):
+        raise InputError(name, f"expected a numpy array, got {type(a).__name__}")
+    if a.dtype != np.float32:
+        raise InputError(name, f"expected dtype float32, got {a.dtype}")
+    return a
+
+
+def _check(name: str, a: np.ndarray, shape: tuple, allow_3x3: bool = False) -> np.ndarray:
     want = [tuple(shape)]
     if allow_3x3:
         want.append(tuple(shape[:-2]) + (3, 3))
-    if tuple(t.shape) not in want:
-        raise InputError(name, f"expected shape {' or '.join(str(w) for w in want)}, got {tuple(t.shape)}")
-    if not bool(torch.isfinite(t).all()):
+    if tuple(a.shape) not in want:
+        raise InputError(name, f"expected shape {' or '.join(str(w) for w in want)}, got {tuple(a.shape)}")
+    if not np.isfinite(a).all():
         raise InputError(name, "contains NaN or inf")
-    return t
+    return a
 
 
-def _check_rigid(name: str, m: torch.Tensor) -> None:
-    r = m[..., :3, :3].double()
-    eye = torch.eye(3, dtype=torch.float64)
-    if float((r @ r.transpose(-1, -2) - eye).abs().max()) > _RIGID_TOL or \
-            float((torch.linalg.det(r) - 1).abs().max()) > _RIGID_TOL:
+def _check_rigid(name: str, m: np.ndarray) -> None:
+    r = m[..., :3, :3].astype(np.float64)
+    if float(np.abs(r @ np.swapaxes(r, -1, -2) - np.eye(3)).max()) > _RIGID_TOL or \
+            float(np.abs(np.linalg.det(r) - 1).max()) > _RIGID_TOL:
         raise InputError(name, "expected a rigid transform: [:3,:3] must be a rotation (R R^T = I, det = 1)")
-    bottom = m[..., 3, :].double()
-    if float((bottom - torch.tensor([0, 0, 0, 1.0], dtype=torch.float64)).abs().max()) > 1e-6:
+    if float(np.abs(m[..., 3, :].astype(np.float64) - [0, 0, 0, 1.0]).max()) > 1e-6:
         raise InputError(name, "expected the last row of a 4x4 transform to be [0, 0, 0, 1]")
+
+
+def _singular(m: np.ndarray) -> bool:
+    return bool((np.abs(np.linalg.det(m[..., :3, :3].astype(np.float64))) < 1e-9).any())
+
+
+def _validate(cfg: ADMapConfig, values: Mapping[str, object], kind: type,
+              to_array: Callable[[str, object], np.ndarray]) -> None:
+    """The checks of :func:`validate_arrays`; ``to_array`` checks the type and dtype of an input
+    of array type ``kind`` and gives it as a numpy array."""
+    n, (h, w) = cfg.num_cams, cfg.image_size
+    img = values.get("img")
+    if isinstance(img, kind) and len(img.shape) == 5:
+        if img.shape[0] == 1 and img.shape[1] != n:
+            raise InputError("img", f"expected {n} cameras ({', '.join(cfg.camera_names)}), got {img.shape[1]}")
+        if tuple(img.shape[-2:]) != (h, w):
+            raise InputError("img", f"expected images of {h}x{w} (config {cfg.name!r}), got "
+                                    f"{img.shape[-2]}x{img.shape[-1]}; resize and pad them first")
+    _check("img", to_array("img", img), (1, n, 3, h, w))
+    _check_rigid("camera2ego", _check("camera2ego", to_array("camera2ego", values.get("camera2ego")), (1, n, 4, 4)))
+    k = _check("camera_intrinsics", to_array("camera_intrinsics", values.get("camera_intrinsics")), (1, n, 4, 4),
+               allow_3x3=True)
+    if _singular(k):
+        raise InputError("camera_intrinsics", "intrinsics K (top-left 3x3) must be invertible")
+    if _singular(_check("img_aug_matrix", to_array("img_aug_matrix", values.get("img_aug_matrix")), (1, n, 4, 4))):
+        raise InputError("img_aug_matrix", "post-rotation [:3,:3] must be invertible")
+    _check_rigid("lidar2ego", _check("lidar2ego", to_array("lidar2ego", values.get("lidar2ego")), (1, 4, 4)))
+    points = values.get("points")
+    if cfg.fusion:
+        if points is None:
+            raise InputError("points", f"fusion model needs points of shape (N, {cfg.lidar_in_channels})")
+        p = to_array("points", points)
+        if p.ndim != 2 or p.shape[1] != cfg.lidar_in_channels:
+            raise InputError("points", f"expected shape (N, {cfg.lidar_in_channels}), got {tuple(p.shape)}")
+        if not np.isfinite(p).all():
+            raise InputError("points", "contains NaN or inf")
+    elif points is not None:
+        raise InputError("points", "camera-only model takes no points")
+
+
+def validate_arrays(cfg: ADMapConfig, arrays: Mapping[str, np.ndarray]) -> None:
+    """Raise :class:`InputError` unless the numpy deploy inputs ``arrays`` (named as
+    :func:`input_specs`) match :func:`input_specs`. Needs no torch, so the service can use it."""
+    _validate(cfg, arrays, np.ndarray, _numpy_array)
 
 
 def validate_inputs(cfg: ADMapConfig, img, camera2ego, camera_intrinsics, img_aug_matrix,
                     lidar2ego, points=None) -> None:
-    """Raise :class:`InputError` unless the inputs match :func:`input_specs`."""
-    n, (h, w) = cfg.num_cams, cfg.image_size
-    if isinstance(img, torch.Tensor) and img.dim() == 5 and img.shape[0] == 1 and img.shape[1] != n:
-        raise InputError("img", f"expected {n} cameras ({', '.join(cfg.camera_names)}), got {img.shape[1]}")
-    if isinstance(img, torch.Tensor) and img.dim() == 5 and tuple(img.shape[-2:]) != (h, w):
-        raise InputError("img", f"expected images of {h}x{w} (config {cfg.name!r}), got "
-                                f"{img.shape[-2]}x{img.shape[-1]}; resize and pad them first")
-    _check("img", img, (1, n, 3, h, w))
-    _check("camera2ego", camera2ego, (1, n, 4, 4))
-    _check_rigid("camera2ego", camera2ego)
-    k = _check("camera_intrinsics", camera_intrinsics, (1, n, 4, 4), allow_3x3=True)
-    det = torch.linalg.det(k[..., :3, :3].double())
-    if bool((det.abs() < 1e-9).any()):
-        raise InputError("camera_intrinsics", "intrinsics K (top-left 3x3) must be invertible")
-    aug = _check("img_aug_matrix", img_aug_matrix, (1, n, 4, 4))
-    if bool((torch.linalg.det(aug[..., :3, :3].double()).abs() < 1e-9).any()):
-        raise InputError("img_aug_matrix", "post-rotation [:3,:3] must be invertible")
-    _check("lidar2ego", lidar2ego, (1, 4, 4))
-    _check_rigid("lidar2ego", lidar2ego)
-    if cfg.fusion:
-        if points is None:
-            raise InputError("points", f"fusion model needs points of shape (N, {cfg.lidar_in_channels})")
-        if not isinstance(points, torch.Tensor):
-            raise InputError("points", f"expected a torch.Tensor, got {type(points).__name__}")
-        if points.dtype != torch.float32:
-            raise InputError("points", f"expected dtype float32, got {str(points.dtype).replace('torch.', '')}")
-        if points.dim() != 2 or points.shape[1] != cfg.lidar_in_channels:
-            raise InputError("points", f"expected shape (N, {cfg.lidar_in_channels}), got {tuple(points.shape)}")
-        if not bool(torch.isfinite(points).all()):
-            raise InputError("points", "contains NaN or inf")
-    elif points is not None:
-        raise InputError("points", "camera-only model takes no points")
+    """Raise :class:`InputError` unless the torch inputs of the eager model match
+    :func:`input_specs` (the checks of :func:`validate_arrays`, on a host copy)."""
+    import torch
+
+    def to_array(name: str, t) -> np.ndarray:
+        if not isinstance(t, torch.Tensor):
+            raise InputError(name, f"expected a torch.Tensor, got {type(t).__name__}")
+        if t.dtype != torch.float32:
+            raise InputError(name, f"expected dtype float32, got {str(t.dtype).replace('torch.', '')}")
+        return t.detach().cpu().numpy()
+
+    values = dict(zip(_EAGER_ARGS, (img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)))
+    _validate(cfg, values, torch.Tensor, to_array)

@@ -20,7 +20,6 @@ Speed: frames/s over the frames run in this call, and the mean milliseconds per 
 """
 from __future__ import annotations
 
-import importlib
 import json
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -209,13 +208,6 @@ def evaluate_source(model_dir, source: Source, backend: str = "ort", threads: in
     todo = [i for i in ids if i not in records]
     journal = Journal(jpath, header, records) if jpath is not None else None
     be = open_backend(md, backend, threads) if todo else None
-    # the input checks of frame_inputs run torch ops: load torch before the clock starts and
-    # keep its pool to the backend's thread count
-    importlib.import_module("admap.deploy.specs")
-    if threads:
-        import torch
-
-        torch.set_num_threads(int(threads))
     timings = []
     t_start = time.perf_counter()
     try:

@@ -85,3 +85,24 @@ def test_stage_breakdown_times_the_maptrv2_decoder():
         rows = {r["stage"]: r for r in stage_breakdown(stripped, inputs, 1)}
     assert "MPN" not in rows and "voxelization" not in rows
     assert rows["decoder stack 0"]["ms"] > 0 and rows["decoder stack 0"]["gflop"] > 0
+
+
+def test_rss_probe_runs_the_runtime_backends_without_torch(tmp_path, fusion_model):
+    """The memory column of the ONNX Runtime / OpenVINO backends is a process without torch,
+    as the service that runs them is."""
+    import numpy as np
+
+    from admap.config.presets import get_config
+    from admap.data.synthetic import generate_frame
+    from admap.deploy.frame_inputs import frame_inputs
+
+    npz = tmp_path / "inputs.npz"
+    np.savez(npz, **frame_inputs(generate_frame(0), get_config("tiny_fusion")).arrays)
+    for backend in ["ort"] + (["openvino"] if HAVE_OPENVINO else []):
+        code = ("import sys; from admap.benchmarks.rss_probe import main; "
+                f"main(['--backend', {backend!r}, '--model', {str(fusion_model)!r}, '--inputs', {str(npz)!r}, "
+                "'--threads', '1']); print('torch' in sys.modules)")
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert res.returncode == 0, res.stderr[-2000:]
+        peak_line, torch_loaded = res.stdout.strip().splitlines()[-2:]
+        assert json.loads(peak_line)["peak_rss_mb"] > 50 and torch_loaded == "False", (backend, res.stdout)
