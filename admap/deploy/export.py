@@ -2,7 +2,7 @@
 
 The directory holds one standard-op ONNX graph from sensor inputs to decoded map elements
 (``1/model.onnx``, voxelization and sparse encoder included, dynamic point count; its
-weights in ``1/model.onnx.data``, which ONNX Runtime maps rather than copies), a
+weights in ``1/model.onnx.data``, so that ONNX Runtime holds them once), a
 TorchScript module (``model.ts``, runs with only torch installed), ``manifest.json``
 (inputs, preprocessing, parity figures, hashes, what was stripped) and a Triton
 ``config.pbtxt`` (the directory is a Triton model-repository entry for its onnxruntime

@@ -57,8 +57,8 @@ def export_onnx_graph(module: torch.nn.Module, args: tuple, path: str | Path, *,
                       input_names=None, output_names=None, dynamic_shapes=None,
                       optimize: bool = True, external_data: bool = False):
     """Dynamo export of ``module(*args)`` to ``path``; returns the ``ONNXProgram``. With
-    ``external_data`` the weights go to ``<path>.data`` beside it (page-aligned: ONNX Runtime
-    maps them instead of copying them out of the parsed graph)."""
+    ``external_data`` the weights go to ``<path>.data`` beside it: ONNX Runtime then reads them
+    straight into its initializers instead of holding a second copy inside the parsed graph."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(module, args, None, dynamo=True, opset_version=opset,

@@ -88,7 +88,7 @@ def test_fusion_graph_and_manifest(fusion_dir):
     import hashlib
     for name, info in m["files"].items():
         assert hashlib.sha256((fusion_dir / name).read_bytes()).hexdigest() == info["sha256"]
-    # the weights live in the external data file that the graph names (ONNX Runtime maps it)
+    # the weights live in the external data file that the graph names (ONNX Runtime holds them once)
     assert m["onnx"]["external_data"] == "1/model.onnx.data"
     assert m["files"]["1/model.onnx.data"]["bytes"] >= 0.9 * 4 * m["params"]
     graph = onnx.load(str(fusion_dir / "1" / "model.onnx"), load_external_data=False).graph
