@@ -45,13 +45,13 @@ import torch
 
 import admap
 from admap.benchmarks.common import gemm_gflops, machine, summarize, vector_extensions
-from admap.benchmarks.rss_probe import PROBED
+from admap.benchmarks.rss_probe import RUNTIME_BACKENDS, open_runtime
 from admap.config.presets import get_config
 from admap.config.resolve import resolve_config
 from admap.deploy.elements import elements_for
 from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.memory import peak_rss_mb, rss_mb
-from admap.deploy.runtime import EagerBackend, ModelDir, OpenVinoBackend, OrtBackend, TorchScriptBackend
+from admap.deploy.runtime import MANIFEST, EagerBackend, ModelDir, OrtBackend
 from admap.deploy.strip import official_backend, strip_for_deploy
 
 STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
@@ -101,15 +101,9 @@ def synthetic_frame(seed: int):
 def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int, int8: ModelDir | None = None):
     if backend == "torch":
         return EagerBackend(stripped, threads)
-    if backend == "ts":
-        return TorchScriptBackend(md, threads)
-    if backend == "ort":
-        return OrtBackend(md, threads, spin=False)  # backends interleave: no busy-waiting
-    if backend == "ort-int8":
-        return OrtBackend(int8, threads, spin=False)
-    if backend == "openvino":
-        return OpenVinoBackend(md, threads)
-    return official_backend(model)
+    if backend == "official":
+        return official_backend(model)
+    return open_runtime(backend, int8 if backend == "ort-int8" else md, threads)
 
 
 def int8_dir(md: ModelDir, given: str | None) -> ModelDir | None:
@@ -119,7 +113,7 @@ def int8_dir(md: ModelDir, given: str | None) -> ModelDir | None:
         return ModelDir.open(given)
     rel = md.manifest.get("variants", {}).get("int8", {}).get("dir")
     for cand in ([md.path / rel] if rel else []) + [md.path.with_name(md.path.name + "_int8")]:
-        if (cand / "manifest.json").is_file():
+        if (cand / MANIFEST).is_file():
             return ModelDir.open(cand)
     return None
 
@@ -157,7 +151,7 @@ def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path,
     """Peak RSS of a fresh process that loads only this backend and runs the frame twice: the
     runtime backends through :mod:`admap.benchmarks.rss_probe` (no torch where the backend
     needs none), the eager ones through this module (they build the model)."""
-    if backend in PROBED:
+    if backend in RUNTIME_BACKENDS:
         model = int8.path if backend == "ort-int8" else model_dir
         cmd = [sys.executable, "-m", "admap.benchmarks.rss_probe", "--backend", backend, "--model", str(model),
                "--inputs", str(inputs_npz), "--threads", str(threads)]

@@ -16,10 +16,12 @@ import numpy as np
 from admap.deploy.memory import peak_rss_mb
 from admap.deploy.runtime import ModelDir, OpenVinoBackend, OrtBackend, TorchScriptBackend
 
-PROBED = ("ort", "ort-int8", "openvino", "ts")
+RUNTIME_BACKENDS = ("ort", "ort-int8", "openvino", "ts")
 
 
-def open_probed(backend: str, model: ModelDir, threads: int):
+def open_runtime(backend: str, model: ModelDir, threads: int | None):
+    """The harness's runtime backend ``backend`` over ``model`` (the int8 directory for
+    ort-int8); ONNX Runtime without busy-waiting, since the harness times backends interleaved."""
     if backend in ("ort", "ort-int8"):
         return OrtBackend(model, threads, spin=False)
     if backend == "openvino":
@@ -29,14 +31,14 @@ def open_probed(backend: str, model: ModelDir, threads: int):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backend", required=True, choices=PROBED)
+    ap.add_argument("--backend", required=True, choices=RUNTIME_BACKENDS)
     ap.add_argument("--model", required=True, help="model directory (the int8 one for ort-int8)")
     ap.add_argument("--inputs", required=True, help=".npz of deploy inputs")
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
     with np.load(args.inputs) as z:
         inputs = {k: z[k] for k in z.files}
-    runner = open_probed(args.backend, ModelDir.open(args.model), args.threads)
+    runner = open_runtime(args.backend, ModelDir.open(args.model), args.threads)
     for _ in range(2):
         runner.run(inputs)
     print(json.dumps({"peak_rss_mb": peak_rss_mb()}))

@@ -32,21 +32,18 @@ from admap.config.resolve import ConfigError, resolve_config
 from admap.deploy.frame_inputs import frame_inputs, resample_points
 from admap.deploy.memory import peak_rss_mb
 from admap.deploy.onnx_export import export_onnx_graph
-from admap.deploy.runtime import EagerBackend, OpenVinoBackend, OrtBackend, TorchScriptBackend, cpu_flags, sha256_file
+from admap.deploy.runtime import (MANIFEST, ONNX_DATA_FILE, ONNX_FILE, TS_FILE, EagerBackend, OpenVinoBackend,
+                                  OrtBackend, TorchScriptBackend, cpu_flags, sha256_file)
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.specs import input_specs, output_specs
 from admap.deploy.strip import (DeployModule, count_flops, official_backend, one2many_drop_effect,
                                  removed_params, strip_for_deploy)
+from admap.deploy.triton import CONFIG_FILE as TRITON_CONFIG
 from admap.deploy.triton import triton_config
 from admap.modeling.checkpoint import CheckpointError, load_model
 from admap.modeling.model import build_model
 
 PARITY_TOL = 1e-4
-ONNX_FILE = "1/model.onnx"
-ONNX_DATA_FILE = "1/model.onnx.data"
-TS_FILE = "model.ts"
-MANIFEST = "manifest.json"
-TRITON_CONFIG = "config.pbtxt"
 STANDARD_DOMAINS = ("", "ai.onnx")
 DEFAULT_RANDOM_CONFIG = "nuscenes_fusion"
 PRECISIONS = ("fp32", "int8", "bf16")

@@ -27,12 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from admap.config.presets import ADMapConfig
-from admap.deploy.runtime import ModelDir, OrtBackend, cpu_flags, sha256_file
+from admap.deploy.runtime import MANIFEST, ONNX_FILE, ModelDir, OrtBackend, cpu_flags, sha256_file
+from admap.deploy.triton import CONFIG_FILE as TRITON_CONFIG
 from admap.deploy.triton import triton_config
 
-ONNX_FILE = "1/model.onnx"
-MANIFEST = "manifest.json"
-TRITON_CONFIG = "config.pbtxt"
 WEIGHTED_OPS = ("Conv", "MatMul", "Gemm")
 CALIBRATION_SEED = 5000
 DRIFT_SEED = 9000

@@ -16,7 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+# the files of an exported model directory (admap.deploy.export and quantize write them)
 MANIFEST = "manifest.json"
+ONNX_FILE = "1/model.onnx"
+ONNX_DATA_FILE = "1/model.onnx.data"
+TS_FILE = "model.ts"
 
 
 class ModelDirError(RuntimeError):
