@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from admap.config.constants import OUTPUT_NAMES, deploy_input_names
+from admap.config.constants import INPUT_NAMES, OUTPUT_NAMES, deploy_input_names
 from admap.config.presets import ADMapConfig
 
 
@@ -66,7 +66,6 @@ def output_specs(cfg: ADMapConfig) -> list[TensorSpec]:
 
 
 _RIGID_TOL = 1e-3
-_EAGER_ARGS = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points")
 
 
 def _numpy_array(name: str, a) -> np.ndarray:
@@ -154,5 +153,5 @@ def validate_inputs(cfg: ADMapConfig, img, camera2ego, camera_intrinsics, img_au
             raise InputError(name, f"expected dtype float32, got {str(t.dtype).replace('torch.', '')}")
         return t.detach().cpu().numpy()
 
-    values = dict(zip(_EAGER_ARGS, (img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)))
+    values = dict(zip(INPUT_NAMES, (img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)))
     _validate(cfg, values, torch.Tensor, to_array)

@@ -2,12 +2,10 @@
 element checks and the pictures."""
 import numpy as np
 import pytest
-from scipy.spatial.distance import cdist
 
 from admap.data import FrameError, MapElement
 from admap.data.synthetic import generate_frame
 from admap.eval import HAVE_SHAPELY, evaluate, resample_polyline
-from admap.eval.chamfer_ap import chamfer_pairs
 
 BACKENDS = ["shapely", "fallback"] if HAVE_SHAPELY else ["fallback"]
 
@@ -44,14 +42,6 @@ def test_buffers_are_planar(backend):
                  classes=("divider",), backend=backend)
     assert r["AP"]["divider"] == {"0.5": 0.0, "1.0": 0.0, "1.5": 0.0}
     assert r["counts"]["divider"] == {"gt": 1, "pred": 1}
-
-
-def test_chamfer_3d_is_bitwise_cdist():
-    rng = np.random.default_rng(2)
-    preds, gts = rng.normal(0, 5, (5, 100, 3)), rng.normal(0, 5, (3, 100, 3))
-    pairs = np.array([(i, j) for i in range(5) for j in range(3)])
-    want = [(cdist(preds[i], gts[j]).min(-1).mean() + cdist(preds[i], gts[j]).min(-2).mean()) / 2 for i, j in pairs]
-    assert chamfer_pairs(preds, gts, pairs, chunk=4).tolist() == want
 
 
 def test_resampling_keeps_z():

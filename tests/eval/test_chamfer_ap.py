@@ -162,13 +162,14 @@ def test_resampling():
     assert np.array_equal(_sample_pred(uneven), uneven)
 
 
-def test_chamfer_is_bitwise_the_reference_formula():
+@pytest.mark.parametrize("dim,seed,n_pred,n_gt,chunk", [(2, 1, 7, 4, 5), (3, 2, 5, 3, 4)], ids=["2d", "3d"])
+def test_chamfer_is_bitwise_the_reference_formula(dim, seed, n_pred, n_gt, chunk):
     # reference: dist = scipy cdist; (dist.min(-1).mean() + dist.min(-2).mean()) / 2
-    rng = np.random.default_rng(1)
-    preds, gts = rng.normal(0, 5, (7, 100, 2)), rng.normal(0, 5, (4, 100, 2))
-    pairs = np.array([(i, j) for i in range(7) for j in range(4)])
+    rng = np.random.default_rng(seed)
+    preds, gts = rng.normal(0, 5, (n_pred, 100, dim)), rng.normal(0, 5, (n_gt, 100, dim))
+    pairs = np.array([(i, j) for i in range(n_pred) for j in range(n_gt)])
     want = [(cdist(preds[i], gts[j]).min(-1).mean() + cdist(preds[i], gts[j]).min(-2).mean()) / 2 for i, j in pairs]
-    assert chamfer_pairs(preds, gts, pairs, chunk=5).tolist() == want
+    assert chamfer_pairs(preds, gts, pairs, chunk=chunk).tolist() == want
     assert chamfer_distance(preds[0], gts[0]) == pytest.approx(want[0], abs=1e-12)
 
 
