@@ -158,9 +158,7 @@ class AV2Dataset(InfoSamples):
 
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT)."""
-        i = self.index(key)
-        info = self.infos[i]
-        where = f"samples[{i}]"
+        info, where = self.sample(key)
         cams = field(info, "cams", where)
         images, intr, c2e = {}, {}, {}
         for name in self.camera_names:

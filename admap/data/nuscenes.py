@@ -249,11 +249,12 @@ def official_lidar2img(cam: Mapping) -> np.ndarray:
 
 
 class InfoSamples:
-    """Samples of an info file by position or token (``infos``, ``_index``, ``info_path`` set by
-    the dataset readers)."""
+    """Samples of an info file by position or token (``infos``, ``_index``, ``_key``,
+    ``info_path`` set by the dataset readers)."""
 
     infos: list
     _index: dict[str, int]
+    _key: str
     info_path: Path
 
     def _set_infos(self, infos: list, key: str, load_interval: int) -> None:
@@ -264,6 +265,7 @@ class InfoSamples:
             field(info, "timestamp", f"{self.info_path}: {key}[{i}]")
         self.infos = sorted(infos, key=lambda e: e["timestamp"])[::max(1, int(load_interval))]
         self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
+        self._key = key
 
     def __len__(self) -> int:
         return len(self.infos)
@@ -281,6 +283,11 @@ class InfoSamples:
         if not -len(self) <= int(key) < len(self):
             raise FrameError("index", f"{key} is outside 0..{len(self) - 1} ({self.info_path})")
         return int(key) % len(self)
+
+    def sample(self, key: int | str) -> tuple[dict, str]:
+        """Sample ``key``'s info and where it sits in the info file (for error messages)."""
+        i = self.index(key)
+        return self.infos[i], f"{self._key}[{i}]"
 
 
 class NuScenesDataset(InfoSamples):
@@ -303,9 +310,7 @@ class NuScenesDataset(InfoSamples):
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT);
         ``with_points=False`` skips the lidar files (camera-only models)."""
-        i = self.index(key)
-        info = self.infos[i]
-        where = f"infos[{i}]"
+        info, where = self.sample(key)
         lidar2ego = pose(info, "lidar2ego", where)
         images, intr, c2e = {}, {}, {}
         for name in self.camera_names:
