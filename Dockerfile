@@ -13,15 +13,17 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /opt/admap
 
-# torch first and alone, the CPU build: nothing after it may pull another torch
-RUN python -m pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+# the exact versions of constraints.txt (shared with scripts/install.sh and CI); torch first and
+# alone, the CPU build: nothing after it may pull another torch
+COPY constraints.txt ./
+RUN python -m pip install -c constraints.txt torch --index-url https://download.pytorch.org/whl/cpu
 
 COPY pyproject.toml ./
 COPY admap ./admap
 COPY export ./export
 COPY serve ./serve
-RUN python -m pip install ".[serve]" \
- && python -c "import torch; assert torch.__version__.startswith('2.13.0'), torch.__version__"
+RUN python -m pip install -c constraints.txt ".[serve]" \
+ && python -c "import torch; assert torch.version.cuda is None, torch.__version__"
 
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin admap
 

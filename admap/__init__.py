@@ -1,11 +1,25 @@
 """admap: ADMap / MapTR vectorized HD-map models in plain PyTorch, ready to deploy."""
+from admap.config.errors import ConfigError
 from admap.config.official import UnsupportedConfigError, config_from_official
-from admap.config.presets import PRESETS, ADMapConfig, get_config
+from admap.config.presets import PRESETS, ADMapConfig
+from admap.config.resolve import resolve_config
 
 __version__ = "0.1.0"
 
-__all__ = ["ADMapConfig", "PRESETS", "get_config", "config_from_official", "UnsupportedConfigError",
-           "build_model", "load_checkpoint", "load_model", "save_checkpoint", "demo_checkpoint", "__version__"]
+__all__ = [
+    "PRESETS",
+    "ADMapConfig",
+    "ConfigError",
+    "UnsupportedConfigError",
+    "__version__",
+    "build_model",
+    "config_from_official",
+    "demo_checkpoint",
+    "load_checkpoint",
+    "load_model",
+    "resolve_config",
+    "save_checkpoint",
+]
 
 
 def __getattr__(name):

@@ -9,6 +9,7 @@ Rendering uses matplotlib's Agg canvas directly (no pyplot state, no display nee
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from collections.abc import Sequence
@@ -30,7 +31,7 @@ def densify(points: np.ndarray, step: float = 0.5) -> np.ndarray:
     """Insert vertices so that no segment is longer than ``step`` (keeps near-plane cuts short)."""
     p = np.asarray(points, dtype=np.float64)
     out = [p[:1]]
-    for a, b in zip(p[:-1], p[1:]):
+    for a, b in itertools.pairwise(p):
         n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
         out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
     return np.concatenate(out)
@@ -149,7 +150,7 @@ def render(frame: SensorFrame, predictions: Sequence[MapElement] | None = None,
 
 def predictions_for(path: Path, frame_id: str) -> list[MapElement]:
     """The predicted elements of ``frame_id`` from an evaluation-layout JSON file."""
-    from admap.eval.chamfer_ap import parse_frames
+    from admap.eval.io import parse_frames
 
     frames = parse_frames(json.loads(Path(path).read_text()), with_scores=True, where="pred.frames")
     if frame_id in frames:
@@ -159,8 +160,8 @@ def predictions_for(path: Path, frame_id: str) -> list[MapElement]:
     raise FrameError("pred.frames", f"no frame with id {frame_id!r} among {len(frames)} frames")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m admap.viz", description=__doc__.split("\n")[0])
+def main(argv=None, prog: str = "python -m admap.viz") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     ap.add_argument("frame_dir", type=Path, help="SensorFrame directory (images, calibration.json, points.bin)")
     ap.add_argument("--pred", type=Path, help="predictions JSON (evaluation layout)")
     ap.add_argument("--score-thr", type=float, default=0.3, help="hide predictions scoring below this")

@@ -22,7 +22,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from admap.deploy.runtime import sha256_file
+from admap.deploy.runtime import ModelDir, ModelDirError, sha256_file
 from admap.modeling.checkpoint import DEMO_CHECKPOINT
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +75,11 @@ def main(argv=None) -> int:
         export = [py, "export/to_onnx.py", "--init", "random", "--seed", "0", "--config", args.config,
                   "--out", model_dir]
     score_thr = args.score_thr if args.score_thr is not None else (0.3 if trained else 0.0)
-    if not (model_dir / "manifest.json").exists():
+    try:
+        ModelDir.open(model_dir)            # an earlier run's export, still intact: reuse it
+    except ModelDirError as exc:
+        if (model_dir / "manifest.json").exists():
+            print(f"# {model_dir.name}: exporting again ({exc})", flush=True)
         _run(export)
     frames = out / "frames"
     _run([py, "-m", "admap.data.synthetic", "--out", frames, "--seed", args.seed, "--count", 1])

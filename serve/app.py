@@ -4,9 +4,11 @@
 
 The model directory is verified (manifest, sha256 of every file), loaded and warmed once in
 :func:`create_app`, before the server accepts a connection; any problem there prints one
-line and exits non-zero. Requests are admitted up to ``ADMAP_MAX_QUEUE`` at a time (503 with
-``Retry-After`` beyond), decoded and preprocessed on a small thread pool and run through the
-model on one dedicated inference thread, so the event loop only moves bytes.
+line and exits non-zero. A request first uploads its body (under its own deadline,
+``ADMAP_BODY_TIMEOUT_S``, holding no inference slot); only a complete and checked frame takes
+one of ``ADMAP_MAX_QUEUE`` slots (503 with ``Retry-After`` beyond), is decoded and
+preprocessed on a small thread pool and run through the model on one dedicated inference
+thread, so the event loop only moves bytes and slow uploads cannot lock good clients out.
 """
 from __future__ import annotations
 
@@ -26,8 +28,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from admap.deploy.runtime import ModelDirError
+from admap.structures.specs import MAX_ABS
 
 from . import __version__
+from .admission import RequestLimit
 from .errors import CALIBRATION_FORMAT, IMAGE_FORMAT, POINTS_FORMAT, ApiError
 from .multipart import drain_unread, read_multipart
 from .predictor import CALIBRATION_PART, MAX_CALIBRATION_BYTES, POINTS_PART, Predictor
@@ -47,6 +51,8 @@ class ServiceState:
     def __init__(self, settings: Settings, predictor: Predictor):
         self.settings, self.predictor = settings, predictor
         self.in_flight = 0
+        self.uploading = 0
+        self.open_requests = 0
         self.served = 0
         self.ready = predictor.warm_ms is not None
         self.prep_pool = ThreadPoolExecutor(settings.workers, thread_name_prefix="admap-prep")
@@ -66,7 +72,7 @@ def load_predictor(settings: Settings) -> Predictor:
         raise StartupError(str(exc)) from None
     try:
         ms = predictor.warm_up()
-    except Exception as exc:  # noqa: BLE001 - any failure here means the model cannot serve
+    except Exception as exc:  # any failure here means the model cannot serve
         raise StartupError(f"{settings.model_dir}: warm-up inference failed ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     log.info("model %s (%s backend) warmed in %.0f ms", predictor.model_id, settings.backend, ms)
@@ -96,7 +102,7 @@ def frame_format_doc(p: Predictor) -> str:
         + "\n\nElements are polylines in metres in the lidar frame, best score first, those with "
         "`score >= score_threshold`. Errors are JSON `{\"error\": {code, field, message, expected}}`: "
         "400 malformed body, 401 bad token, 408 body too slow, 413 over a limit, 415 wrong content type, "
-        "422 a field is invalid, 503 queue full (with `Retry-After`)."
+        "422 a field is invalid, 503 queue or request limit full (with `Retry-After`)."
     )
 
 
@@ -117,13 +123,17 @@ def _row(*cells) -> dict:
 
 def calibration_schema(camera_names) -> dict:
     """The calibration part as JSON Schema: what the service checks that JSON Schema can say
-    (shapes, fx, fy > 0, the constant last rows, one entry per camera part); the rest (finite,
+    (shapes, fx, fy > 0, the value bounds of translations and K, the constant last rows, one
+    entry per camera part); the rest (finite,
     K invertible, rotation blocks orthonormal) is in the descriptions and answered with 422."""
-    rigid = _matrix([_row(_number(), _number(), _number(), _number()) for _ in range(3)]
+    t, k = MAX_ABS["translation"], MAX_ABS["camera_intrinsics"]
+    rigid = _matrix([_row(_number(), _number(), _number(), _number(minimum=-t, maximum=t)) for _ in range(3)]
                     + [{"const": [0, 0, 0, 1]}], "4x4 rigid transform: [:3,:3] a rotation (R R^T = I, det 1), "
                                                  "last row [0, 0, 0, 1]")
-    intrinsics = _matrix([_row(_number(exclusiveMinimum=0), _number(), _number()),
-                          _row(_number(), _number(exclusiveMinimum=0), _number()), {"const": [0, 0, 1]}],
+    intrinsics = _matrix([_row(_number(exclusiveMinimum=0, maximum=k), _number(minimum=-k, maximum=k),
+                               _number(minimum=-k, maximum=k)),
+                          _row(_number(minimum=-k, maximum=k), _number(exclusiveMinimum=0, maximum=k),
+                               _number(minimum=-k, maximum=k)), {"const": [0, 0, 1]}],
                          "3x3 pinhole K of the image as sent: fx, fy > 0, invertible, last row [0, 0, 1]")
     camera = {"type": "object", "required": ["intrinsics", "camera2ego"],
               "properties": {"intrinsics": intrinsics, "camera2ego": rigid}}
@@ -163,6 +173,12 @@ def predict_openapi(p: Predictor) -> dict:
                                 "encoding": encoding}}}}
 
 
+def internal_error(what: str, exc: Exception) -> ApiError:
+    """The one 500 a bug costs (logged with its traceback), never the process."""
+    log.exception(what)
+    return ApiError(500, "internal_error", "server", f"{type(exc).__name__}: {str(exc)[:300]}")
+
+
 def _error_response(exc: ApiError) -> JSONResponse:
     return JSONResponse(exc.body(), status_code=exc.status, headers=exc.headers)
 
@@ -182,12 +198,14 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
                     + (" + lidar" if predictor.fusion else "") + f". Model `{predictor.model_id}`.\n\n"
                     + frame_format_doc(predictor))
     app.state.serve = state
+    app.add_middleware(RequestLimit, counts=state, max_requests=settings.max_requests,
+                       retry_after_s=settings.retry_after_s)
     bearer = HTTPBearer(auto_error=False, description="ADMAP_API_TOKEN, enforced on /predict when set")
     error_responses = {code: {"model": ErrorResponse, "description": what} for code, what in (
         (400, "malformed multipart body"), (401, "missing or wrong bearer token"), (408, "body too slow"),
         (413, "body, part, image or point count over a limit"), (415, "not multipart/form-data, or a part of "
          "the wrong Content-Type"), (422, "a part is missing, extra or invalid"),
-        (500, "internal error"), (503, "queue full; retry after Retry-After seconds"))
+        (500, "internal error"), (503, "queue or request limit full; retry after Retry-After seconds"))
         if code != 401 or settings.api_token is not None}
 
     @app.exception_handler(ApiError)
@@ -212,6 +230,11 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
                                         f"{exc.detail}", "GET /healthz, /readyz, /v1/model; POST /predict",
                                         headers=dict(exc.headers or {})))
 
+    @app.exception_handler(Exception)
+    async def on_unexpected(request: Request, exc: Exception):
+        log.error("unhandled %s on %s %s", type(exc).__name__, request.method, request.url.path)
+        return _error_response(ApiError(500, "internal_error", "server", type(exc).__name__))
+
     # (a Depends default, not Annotated: annotations are strings here and bearer is local)
     async def require_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:  # noqa: B008
         token = settings.api_token
@@ -229,12 +252,14 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
     async def healthz():
         return {"status": "alive"}
 
-    @app.get("/readyz", summary="Readiness: model loaded and warmed, queue not full",
+    @app.get("/readyz", summary="Readiness: model loaded and warmed, queue not full (uploads do not count)",
              response_model=Readiness, responses={503: {"model": Readiness}})
     async def readyz():
         ok = state.ready and state.in_flight < settings.max_queue
         body = {"ready": ok, "model_id": predictor.model_id, "warmed": state.ready,
-                "in_flight": state.in_flight, "max_queue": settings.max_queue, "served": state.served}
+                "in_flight": state.in_flight, "max_queue": settings.max_queue, "uploading": state.uploading,
+                "open_requests": state.open_requests, "max_requests": settings.max_requests,
+                "served": state.served}
         return JSONResponse(body, status_code=200 if ok else 503)
 
     @app.get("/v1/model", summary="The loaded model: manifest summary, frame format, limits",
@@ -252,23 +277,32 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
             description=f"keep elements with score >= this (default {settings.score_threshold}, "
                         "ADMAP_SCORE_THRESHOLD)")):
         t0 = time.perf_counter()
+        deadline = time.monotonic() + settings.body_timeout_s
         if not state.ready:
             raise ApiError(503, "not_ready", "server", "the model is not ready", "retry later",
                            headers={"Retry-After": str(settings.retry_after_s)})
-        if state.in_flight >= settings.max_queue:
-            raise ApiError(503, "overloaded", "server", f"{state.in_flight} frames in flight, queue is full",
-                           f"retry after {settings.retry_after_s} s",
-                           headers={"Retry-After": str(settings.retry_after_s)})
         thr = settings.score_threshold if score_threshold is None else float(score_threshold)
-        state.in_flight += 1
+        state.uploading += 1
         try:
             parts = await read_multipart(
-                request, max_body=settings.max_body_bytes, timeout_s=settings.body_timeout_s,
+                request, max_body=settings.max_body_bytes, deadline=deadline, timeout_s=settings.body_timeout_s,
                 max_parts=len(predictor.expected_parts), part_limits=predictor.part_limits(),
                 allowed=predictor.expected_parts,
                 expected="multipart/form-data with parts " + ", ".join(predictor.expected_parts))
             files, dims = predictor.check_parts(parts)
             del parts
+        except ApiError:
+            raise
+        except Exception as exc:  # a bug must cost one 500, never the process
+            raise internal_error("reading the frame failed", exc) from None
+        finally:
+            state.uploading -= 1
+        if state.in_flight >= settings.max_queue:
+            raise ApiError(503, "overloaded", "server", f"{state.in_flight} frames in flight, queue is full",
+                           f"retry after {settings.retry_after_s} s",
+                           headers={"Retry-After": str(settings.retry_after_s)})
+        state.in_flight += 1
+        try:
             t_recv = time.perf_counter()
             loop = asyncio.get_running_loop()
             prepared = await loop.run_in_executor(state.prep_pool, prepare, files, dims)
@@ -278,9 +312,8 @@ def build_app(settings: Settings, predictor: Predictor) -> FastAPI:
             t_end = time.perf_counter()
         except ApiError:
             raise
-        except Exception as exc:  # noqa: BLE001 - a bug must cost one 500, never the process
-            log.exception("predict failed")
-            raise ApiError(500, "internal_error", "server", f"{type(exc).__name__}: {str(exc)[:300]}") from None
+        except Exception as exc:
+            raise internal_error("predict failed", exc) from None
         finally:
             state.in_flight -= 1
         state.served += 1

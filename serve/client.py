@@ -54,9 +54,11 @@ def frame_parts(frame_dir) -> list[tuple[str, str, str, bytes]]:
 
 
 def dataset_parts(kind: str, root, info, sample: str | None = None, index: int | None = None,
-                  with_points: bool = True, image_format: str = "png") -> list[tuple[str, str, str, bytes]]:
+                  with_points: bool = True, image_format: str = "png",
+                  **reader_options) -> list[tuple[str, str, str, bytes]]:
     """The parts of one sample of a nuScenes (``kind="nuscenes"``) or Argoverse 2 (``"av2"``)
-    info pickle: by token ``sample`` or position ``index``."""
+    info pickle: by token ``sample`` or position ``index``; ``reader_options`` go to the reader
+    (e.g. nuScenes ``sweep_choice`` / ``sweep_seed``)."""
     from admap.data.frame import CALIBRATION_FILE, POINTS_FILE, encode_frame
 
     if kind == "nuscenes":
@@ -65,7 +67,8 @@ def dataset_parts(kind: str, root, info, sample: str | None = None, index: int |
         from admap.data.av2 import AV2Dataset as Dataset
     else:
         raise ValueError(f"kind must be 'nuscenes' or 'av2', got {kind!r}")
-    frame = Dataset(root, info).frame(sample if sample is not None else int(index or 0), with_points=with_points)
+    key = sample if sample is not None else int(index or 0)
+    frame = Dataset(root, info, **reader_options).frame(key, with_points=with_points)
     files = encode_frame(frame, image_format)
     parts = [(Path(n).stem, n, IMAGE_TYPES[Path(n).suffix.lower()], data) for n, data in files.items()
              if Path(n).suffix.lower() in IMAGE_TYPES]
@@ -128,6 +131,10 @@ def main(argv=None) -> int:
     pick.add_argument("--sample", help="sample token in the info file")
     pick.add_argument("--index", type=int, help="sample position in the info file (sorted by timestamp)")
     ap.add_argument("--no-points", action="store_true", help="post no lidar points (camera-only models)")
+    ap.add_argument("--sweep-choice", choices=("first", "random"), default="first",
+                    help="nuScenes sweeps: the first 9 (default, deterministic) or the official configs' random "
+                         "draw of 9 (np.random.choice, test_mode=False)")
+    ap.add_argument("--sweep-seed", type=int, help="seed of the random sweep draw (sample k uses seed + k)")
     ap.add_argument("--url", default="http://127.0.0.1:8000")
     ap.add_argument("--token", default=os.environ.get("ADMAP_API_TOKEN"), help="bearer token (ADMAP_API_TOKEN)")
     ap.add_argument("--score-threshold", type=float, help="server default if not given")
@@ -145,9 +152,10 @@ def main(argv=None) -> int:
         else:
             from admap.data.frame import FrameError
 
+            options = dict(sweep_choice=args.sweep_choice, sweep_seed=args.sweep_seed) if args.nuscenes else {}
             try:
                 parts = dataset_parts("nuscenes" if args.nuscenes else "av2", root, args.info, args.sample,
-                                      args.index, with_points=not args.no_points)
+                                      args.index, with_points=not args.no_points, **options)
             except FrameError as exc:
                 raise FrameDirError(str(exc)) from None
     except (FrameDirError, OSError) as exc:

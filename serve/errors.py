@@ -6,11 +6,14 @@ one (``calibration.cameras.CAM_FRONT.intrinsics``), a query parameter, or the re
 """
 from __future__ import annotations
 
+from admap.structures.specs import MAX_ABS
 
 CALIBRATION_FORMAT = ('JSON {"cameras": {NAME: {"intrinsics": 3x3 pinhole K (fx, fy > 0, last row [0, 0, 1]), '
                       '"camera2ego": 4x4 rigid transform}}, "lidar2ego": 4x4 rigid transform}, one entry '
-                      'per camera part, finite numbers')
-POINTS_FORMAT = "raw little-endian float32, N x 5 (x, y, z, intensity, time lag; 20 bytes per point), finite"
+                      f'per camera part, finite numbers (translations within +-{MAX_ABS["translation"]:g} m, '
+                      f'intrinsics within +-{MAX_ABS["camera_intrinsics"]:g})')
+POINTS_FORMAT = ("raw little-endian float32, N x 5 (x, y, z, intensity, time lag; 20 bytes per point), finite, "
+                 f"every value within +-{MAX_ABS['points']:g}")
 IMAGE_FORMAT = "a JPEG or PNG image (8-bit, any resolution)"
 
 

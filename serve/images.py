@@ -24,7 +24,7 @@ def sniff_image(data: bytes) -> tuple[str, int, int]:
             raise ImageHeaderError(f"PNG header says {w}x{h} pixels")
         return "png", h, w
     if data.startswith(JPEG_MAGIC):
-        return ("jpeg",) + _jpeg_size(data)
+        return ("jpeg", *_jpeg_size(data))
     head = bytes(data[:8])
     raise ImageHeaderError(f"neither JPEG nor PNG (starts with {head!r})" if head else "empty part")
 

@@ -3,15 +3,15 @@
 Starlette's form parser spools files to disk and caps plain fields at 1 MB; a sensor frame
 is a handful of parts whose sizes we bound ourselves, so we drive python-multipart directly:
 the body is counted as it arrives (413 past ``max_body``, before it is all buffered), each
-part has its own cap, duplicates and unnamed parts are rejected, and a slow sender is cut
-off after ``timeout_s`` (408).
+part has its own cap, duplicates and unnamed parts are rejected, and the whole body must
+arrive by the request's deadline (408).
 """
 from __future__ import annotations
 
 import asyncio
 import time
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -19,7 +19,6 @@ from starlette.requests import ClientDisconnect, Request
 
 from .errors import ApiError
 
-DRAIN_FACTOR = 4
 BODY_READ = "admap.body_read"
 
 
@@ -123,20 +122,11 @@ def multipart_boundary(content_type: str | None, expected: str) -> bytes:
     return boundary
 
 
-async def _drain(stream, budget: int, deadline: float) -> None:
-    """Read and drop what the client is still sending, so it sees our answer instead of a reset."""
-    try:
-        async for chunk in stream:
-            budget -= len(chunk)
-            if budget < 0 or time.monotonic() > deadline:
-                return
-    except ClientDisconnect:
-        return
-
-
 async def drain_unread(request: Request, budget: int, timeout_s: float) -> None:
-    """Swallow a body nobody read (the request was refused before :func:`read_multipart`), so
-    that the client gets the error answer instead of a broken pipe."""
+    """Read and drop a body nobody read (the request was refused before
+    :func:`read_multipart`: a bad token, path or query), for at most ``timeout_s`` (a timer)
+    and ``budget`` bytes, so that a client that sends its whole body before reading gets the
+    answer instead of a reset even without :mod:`serve.protocol` underneath."""
     if request.scope.get(BODY_READ) or request.method in ("GET", "HEAD"):
         return
     if request.headers.get("content-length", "0") == "0" and "chunked" not in request.headers.get(
@@ -145,16 +135,25 @@ async def drain_unread(request: Request, budget: int, timeout_s: float) -> None:
     request.scope[BODY_READ] = True
     try:
         async with asyncio.timeout(timeout_s):
-            await _drain(request.stream(), budget, time.monotonic() + timeout_s)
-    except (TimeoutError, RuntimeError):
+            async for chunk in request.stream():
+                budget -= len(chunk)
+                if budget < 0:
+                    return
+    except (TimeoutError, ClientDisconnect, RuntimeError):
         return
 
 
-async def read_multipart(request: Request, *, max_body: int, timeout_s: float, max_parts: int,
+async def read_multipart(request: Request, *, max_body: int, deadline: float, timeout_s: float, max_parts: int,
                          part_limits: Mapping[str, tuple[int, str]], expected: str,
                          allowed: tuple[str, ...] | None = None) -> dict[str, Part]:
     """All parts of the request body by name (only ``allowed`` names, if given); raises
-    :class:`ApiError` (400/408/413/415/422)."""
+    :class:`ApiError` (400/408/413/415/422).
+
+    The whole body must be in by ``deadline`` (``time.monotonic()``; ``timeout_s`` is what
+    the 408 says): a timer, not a check per chunk, so a client that goes silent is cut too.
+    A body over ``max_body`` is refused as soon as that is known (from Content-Length, or
+    the first chunk past it), never read to its end; the connection then discards the rest
+    (:mod:`serve.protocol`)."""
     boundary = multipart_boundary(request.headers.get("content-type"), expected)
     collector = _Collector(max_parts, part_limits, max_body, allowed)
     try:
@@ -162,11 +161,9 @@ async def read_multipart(request: Request, *, max_body: int, timeout_s: float, m
     except FormParserError as exc:   # e.g. a boundary over python-multipart's 256 bytes
         raise ApiError(400, "malformed_body", "content-type", f"unusable multipart boundary ({exc})",
                        "a boundary of 1 to 70 characters (RFC 2046)") from None
-    deadline = time.monotonic() + timeout_s
-    request.scope[BODY_READ] = True
-    stream = request.stream()
     too_large = ApiError(413, "body_too_large", "body", f"request body is larger than {max_body} bytes",
                          f"at most {max_body} bytes (ADMAP_MAX_BODY_BYTES)")
+    request.scope[BODY_READ] = True
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -175,22 +172,15 @@ async def read_multipart(request: Request, *, max_body: int, timeout_s: float, m
             raise ApiError(400, "malformed_body", "content-length", f"Content-Length {declared!r} is not a number",
                            "a byte count") from None
         if declared_n > max_body:
-            if declared_n <= DRAIN_FACTOR * max_body:
-                await _drain(stream, declared_n, deadline)
             raise too_large
     received = 0
     try:
         async with asyncio.timeout(max(0.0, deadline - time.monotonic())):
-            async for chunk in stream:
+            async for chunk in request.stream():
                 received += len(chunk)
                 if received > max_body:
-                    await _drain(stream, (DRAIN_FACTOR - 1) * max_body, deadline)
                     raise too_large
-                try:
-                    parser.write(chunk)
-                except (ApiError, FormParserError):
-                    await _drain(stream, DRAIN_FACTOR * max_body, deadline)
-                    raise
+                parser.write(chunk)
             parser.finalize()
     except TimeoutError:
         raise ApiError(408, "body_timeout", "body", f"the request body did not arrive within {timeout_s:g} s",

@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from admap.data import FrameError, SensorFrame, decode_frame, encode_frame
 from admap.deploy.elements import element_json, elements_for
 from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.runtime import ModelDir, ModelDirError, open_backend
-from admap.deploy.specs import InputError
+from admap.structures.specs import InputError
 
 from .errors import IMAGE_FORMAT, POINTS_FORMAT, ApiError, frame_field, invalid
 from .images import ImageHeaderError, sniff_image
@@ -81,21 +81,25 @@ class Predictor:
                                    if self.precision != "fp32" else "") + "; use --backend ort")
         self.model_id = str(m.get("model_id") or f"admap_{self.cfg.name}")
         self.fusion = self.cfg.fusion
-        self.expected_parts = self.camera_names + (CALIBRATION_PART, POINTS_PART)
+        self.expected_parts = (*self.camera_names, CALIBRATION_PART, POINTS_PART)
         self.backend_name = settings.backend
         try:
             import onnxruntime
 
             onnxruntime.set_default_logger_severity(3)
             self.backend = open_backend(self.model_dir, settings.backend, settings.threads)
-        except Exception as exc:  # noqa: BLE001 - whatever the loader raises becomes one line
+        except Exception as exc:  # whatever the loader raises becomes one line
             key = "torchscript" if settings.backend == "ts" else "onnx"
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ModelDirError(f"{self.model_dir.path}: cannot load {m.get(key, {}).get('file')} with "
                                 f"backend {settings.backend!r} ({type(exc).__name__}: {first[:300]})") from None
-        if sorted(self.backend.input_names) != sorted(wanted):
+        # the ONNX graph's inputs: the sensors, then the LSS cell plan its backend makes per
+        # calibration (model.ts takes the sensors alone)
+        planned = getattr(self.backend, "geometry", None) is not None
+        graph = self.model_dir.graph_input_names if planned else wanted
+        if sorted(self.backend.input_names) != sorted(graph):
             raise ModelDirError(f"{self.model_dir.path}: the {settings.backend} graph takes "
-                                f"{self.backend.input_names}, the manifest says {wanted}")
+                                f"{self.backend.input_names}, the manifest says {graph}")
         self.warm_ms: float | None = None
 
     # ------------------------------------------------------------------ request side

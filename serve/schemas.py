@@ -59,8 +59,11 @@ class Readiness(BaseModel):
     ready: bool
     model_id: str
     warmed: bool
-    in_flight: int = Field(description="frames admitted now")
+    in_flight: int = Field(description="complete frames admitted now (queued or running)")
     max_queue: int
+    uploading: int = Field(description="requests still receiving their body (hold no queue slot)")
+    open_requests: int = Field(description="open requests other than /healthz and /readyz")
+    max_requests: int
     served: int = Field(description="frames answered with 200 since start")
 
 

@@ -7,10 +7,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass
 from collections.abc import Mapping
+from dataclasses import dataclass
 
-BACKENDS = ("ort", "ts", "openvino")
+from admap.deploy.runtime import BACKENDS as RUNTIME_BACKENDS
+
+BACKENDS = tuple(RUNTIME_BACKENDS)      # the runtime's backends, one list (ort, ts, openvino, openvino-int8)
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
 
@@ -34,6 +36,10 @@ class Settings:
     max_points: int = 2_000_000
     max_image_pixels: int = 4096 * 4096
     body_timeout_s: float = 60.0
+    header_timeout_s: float = 10.0
+    keep_alive_s: float = 5.0
+    max_requests: int = 64
+    max_connections: int = 512
     score_threshold: float = 0.3
     api_token: str | None = None
     log_level: str = "info"
@@ -45,13 +51,19 @@ class Settings:
             raise SettingsError(f"ADMAP_BACKEND / --backend must be one of {list(BACKENDS)}, got {self.backend!r}")
         if not 0 < self.port < 65536:
             raise SettingsError(f"ADMAP_PORT / --port must be in 1..65535, got {self.port}")
-        for name in ("workers", "max_queue", "retry_after_s", "max_body_bytes", "max_points", "max_image_pixels"):
+        for name in ("workers", "max_queue", "retry_after_s", "max_body_bytes", "max_points", "max_image_pixels",
+                     "max_requests", "max_connections"):
             if getattr(self, name) < 1:
                 raise SettingsError(f"{ENV_NAMES[name]} must be >= 1, got {getattr(self, name)}")
         if self.threads is not None and self.threads < 1:
             raise SettingsError(f"ADMAP_THREADS must be >= 1, got {self.threads}")
-        if not (math.isfinite(self.body_timeout_s) and self.body_timeout_s > 0):
-            raise SettingsError(f"ADMAP_BODY_TIMEOUT_S must be > 0, got {self.body_timeout_s}")
+        for name in ("body_timeout_s", "header_timeout_s", "keep_alive_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise SettingsError(f"{ENV_NAMES[name]} must be > 0, got {value}")
+        if self.max_requests < self.max_queue:
+            raise SettingsError(f"ADMAP_MAX_REQUESTS ({self.max_requests}) must be >= ADMAP_MAX_QUEUE "
+                                f"({self.max_queue}): every queued frame is also an open request")
         if not (math.isfinite(self.score_threshold) and 0.0 <= self.score_threshold <= 1.0):
             raise SettingsError(f"ADMAP_SCORE_THRESHOLD must be in [0, 1], got {self.score_threshold}")
         if self.log_level.lower() not in LOG_LEVELS:
@@ -70,7 +82,9 @@ ENV_NAMES = {
     "threads": "ADMAP_THREADS", "workers": "ADMAP_WORKERS", "max_queue": "ADMAP_MAX_QUEUE",
     "retry_after_s": "ADMAP_RETRY_AFTER_S", "max_body_bytes": "ADMAP_MAX_BODY_BYTES",
     "max_points": "ADMAP_MAX_POINTS", "max_image_pixels": "ADMAP_MAX_IMAGE_PIXELS",
-    "body_timeout_s": "ADMAP_BODY_TIMEOUT_S", "score_threshold": "ADMAP_SCORE_THRESHOLD",
+    "body_timeout_s": "ADMAP_BODY_TIMEOUT_S", "header_timeout_s": "ADMAP_HEADER_TIMEOUT_S",
+    "keep_alive_s": "ADMAP_KEEP_ALIVE_S", "max_requests": "ADMAP_MAX_REQUESTS",
+    "max_connections": "ADMAP_MAX_CONNECTIONS", "score_threshold": "ADMAP_SCORE_THRESHOLD",
     "api_token": "ADMAP_API_TOKEN", "log_level": "ADMAP_LOG_LEVEL",
 }
 

@@ -17,16 +17,25 @@ Method (printed with the results):
 - the stage breakdown times the PyTorch eager deploy model with module hooks and counts each
   stage's FLOPs with torch's FLOP counter; the machine's fp32 GEMM rate is measured with a
   large matmul in the same run, and floor = total GFLOP / GEMM rate;
-- the ONNX Runtime backends get a stage table of their own: ONNX Runtime's per-node profile
-  of a separate session (same options and threads), runs after the first summed per stage by
-  the module each node was exported from; "rest" is the run time no node accounts for.
+- the ONNX Runtime and OpenVINO backends get a stage table of their own from their runtime's
+  profiler, on a separate session / compiled model (same settings and threads, profiling on):
+  ONNX Runtime's per-node profile, OpenVINO's per-layer counters; runs after the first, each
+  node or layer summed per stage by the module its ONNX node was exported from (by its name,
+  the names of what it was made from, else its neighbours in the graph the runtime ran);
+  "head+decode (rest)" is the head's own nodes, "unmapped nodes" the executed ones tied to no
+  stage, "unattributed" the run time no node accounts for; the attributed share is the named
+  stages' part of the run (admap.benchmarks.runtime_stages).
 Backends: torch (eager, stripped deploy model), ts (exported TorchScript), ort (ONNX Runtime
 CPU, all graph optimisations, no busy-waiting between runs, which would take the cores from the
 backend timed next), ort-int8 (the same on the statically quantized graph of DIR_int8, from
 export/to_onnx.py --precision int8), openvino (OpenVINO CPU plugin, fp32, on the same ONNX
-graph), official (full training structure in eval mode, all decoder stacks run as the
-research code does at inference). No ort-bf16: ONNX Runtime's CPU provider has no bf16
-Conv / MatMul kernels.
+graph), openvino-int8 (OpenVINO on the int8 QDQ graph of DIR_int8), official (full training
+structure in eval mode, all decoder stacks run as the research code does at inference).
+No ort-bf16: ONNX Runtime's CPU provider has no bf16 Conv / MatMul kernels.
+The runtime backends keep the LSS cell plan per calibration (the frame's calibration is fixed,
+so every timed run reuses it); ``--geometry-cache both`` adds a ``<backend>:nocache`` column
+per runtime backend that makes the plan (geometry graph + planning) in every run, and each
+runtime backend reports the time one plan takes.
 """
 from __future__ import annotations
 
@@ -46,26 +55,29 @@ import torch
 import admap
 from admap.benchmarks.common import gemm_gflops, machine, summarize, vector_extensions
 from admap.benchmarks.rss_probe import RUNTIME_BACKENDS, open_runtime
-from admap.config.presets import get_config
+from admap.benchmarks.runtime_stages import (
+    ATTRIBUTED_SHARE_TARGET,
+    NOT_STAGES,
+    PROFILED_BACKENDS,
+    runtime_stage_breakdown,
+)
 from admap.config.resolve import resolve_config
 from admap.deploy.elements import elements_for
 from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.memory import peak_rss_mb, rss_mb
-from admap.deploy.runtime import MANIFEST, EagerBackend, ModelDir, OrtBackend
-from admap.deploy.strip import official_backend, strip_for_deploy
+from admap.deploy.runtime import MANIFEST, ModelDir, ModelDirError
+from admap.deploy.strip import strip_for_deploy
+from admap.deploy.torch_runtime import EagerBackend, OfficialBackend
+from admap.modeling.stages import StageMeter, stage_flops
 
-STAGES = [("image backbone+FPN", ("img_backbone", "img_neck")),
-          ("DepthNet", ("pts_bbox_head.transformer.encoder.depth_net",)),
-          ("LSS geometry+pooling", ("pts_bbox_head.transformer.encoder",)),
-          ("voxelization", ("lidar_modal_extractor.voxelize",)),
-          ("sparse encoder", ("lidar_modal_extractor.backbone",)),
-          ("fuser", ("pts_bbox_head.transformer.fuser",)),
-          ("MPN", ("pts_bbox_head.neck",))]
-BACKEND_NAMES = ("torch", "ts", "ort", "ort-int8", "openvino", "official")
-ORT_BACKENDS = ("ort", "ort-int8")
-FLOP_KEYS = {"image backbone+FPN": ("ResNet", "FPN"), "DepthNet": ("LSSTransform.depth_net",),
-             "LSS geometry+pooling": ("LSSTransform",), "sparse encoder": ("LidarBranch.backbone",),
-             "fuser": ("ConvFuser",), "MPN": ("FastPN",), "decoder": ("MapTRDecoder",)}
+BACKEND_NAMES = ("torch", "ts", "ort", "ort-int8", "openvino", "openvino-int8", "official")
+INT8_BACKENDS = ("ort-int8", "openvino-int8")      # run the int8 directory
+NOCACHE = ":nocache"  # suffix of a runtime backend that makes the LSS plan every run
+ONNX_BACKENDS = ("ort", "ort-int8", "openvino", "openvino-int8")  # those that take the plan (model.ts does not)
+
+
+def base_backend(name: str) -> str:
+    return name.removesuffix(NOCACHE)
 
 
 class RssSampler:
@@ -102,8 +114,10 @@ def make_runner(backend: str, md: ModelDir, model, stripped, names, threads: int
     if backend == "torch":
         return EagerBackend(stripped, threads)
     if backend == "official":
-        return official_backend(model)
-    return open_runtime(backend, int8 if backend == "ort-int8" else md, threads)
+        return OfficialBackend(model)
+    base = base_backend(backend)
+    return open_runtime(base, int8 if base in INT8_BACKENDS else md, threads,
+                        geometry_cache=not backend.endswith(NOCACHE))
 
 
 def int8_dir(md: ModelDir, given: str | None) -> ModelDir | None:
@@ -118,41 +132,13 @@ def int8_dir(md: ModelDir, given: str | None) -> ModelDir | None:
     return None
 
 
-def ort_stage_breakdown(model: ModelDir, inputs: dict, threads: int, iters: int) -> list[dict]:
-    """Per-stage ms of an ONNX Runtime session from its per-node profile (runs after the
-    first), stages by the module each node came from (``admap.deploy.quantize.STAGES``)."""
-    import onnx
-
-    from admap.deploy.quantize import REST, STAGES, profile_stage, profile_stages
-
-    stages = profile_stages(onnx.load(str(model.file("onnx"))))
-    with tempfile.TemporaryDirectory(prefix="admap_prof_") as d:
-        backend = OrtBackend(model, threads, spin=False, profile=str(Path(d) / "ort"))
-        for _ in range(iters + 1):
-            backend.run(inputs)
-        events = json.loads(Path(backend.session.end_profiling()).read_text())
-    runs = sorted((e for e in events if e.get("cat") == "Session" and e.get("name") == "model_run"),
-                  key=lambda e: e["ts"])
-    if not runs:
-        return []
-    after = runs[0]["ts"] + runs[0]["dur"]
-    total_us = sum(e["dur"] for e in runs[1:])
-    times = {s: 0.0 for s, _ in STAGES} | {REST: 0.0}
-    for e in events:
-        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time") and e["ts"] >= after:
-            times[profile_stage(e["name"][: -len("_kernel_time")], stages)] += e["dur"]
-    times[REST] += total_us - sum(times.values())
-    n = max(1, len(runs) - 1)
-    return [{"stage": s, "ms": t / n / 1e3} for s, t in times.items()]
-
-
 def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path,
               int8: ModelDir | None = None) -> float | None:
     """Peak RSS of a fresh process that loads only this backend and runs the frame twice: the
     runtime backends through :mod:`admap.benchmarks.rss_probe` (no torch where the backend
     needs none), the eager ones through this module (they build the model)."""
     if backend in RUNTIME_BACKENDS:
-        model = int8.path if backend == "ort-int8" else model_dir
+        model = int8.path if backend in INT8_BACKENDS else model_dir
         cmd = [sys.executable, "-m", "admap.benchmarks.rss_probe", "--backend", backend, "--model", str(model),
                "--inputs", str(inputs_npz), "--threads", str(threads)]
     else:
@@ -167,74 +153,31 @@ def rss_probe(backend: str, model_dir: Path, threads: int, inputs_npz: Path,
 
 
 def stage_breakdown(model, inputs: dict, iters: int) -> list[dict]:
-    """Per-stage ms (module hooks) and GFLOP (torch FLOP counter) of the eager deploy model."""
-    from torch.utils.flop_counter import FlopCounterMode
-
+    """Per-stage ms and GFLOP (torch FLOP counter) of the eager deploy model, by the one stage
+    table (:mod:`admap.modeling.stages`); the first run is a warm-up."""
     args = {k: torch.from_numpy(v) for k, v in inputs.items()}
-    modules = dict(model.named_modules())
-    stack = model.pts_bbox_head.final_stack
-    decoder = f"pts_bbox_head.transformer.decoder.{stack}"
-    if decoder not in modules:  # MapTRv2: one stack, no MPN
-        decoder = "pts_bbox_head.transformer.decoder"
-    stages = list(STAGES) + [(f"decoder stack {stack}", (decoder,))]
-    times = {s: 0.0 for s, _ in stages}
-    starts: dict[str, float] = {}
-    handles = []
-    for stage, paths in stages:
-        for p in paths:
-            if p not in modules:
-                continue
-            mod = modules[p]
-
-            def pre(_m, _a, stage=stage, p=p):
-                starts[p] = time.perf_counter()
-
-            def post(_m, _a, _o, stage=stage, p=p):
-                times[stage] += time.perf_counter() - starts.pop(p)
-            handles += [mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)]
-    total = 0.0
+    with torch.inference_mode(), StageMeter(model, time.perf_counter) as meter:
+        model.forward_deploy(**args)
+        runs = [meter.measure(lambda: model.forward_deploy(**args)) for _ in range(iters)]
     with torch.inference_mode():
-        model.forward_deploy(**args)
-        for s in times:
-            times[s] = 0.0
-        for _ in range(iters):
-            t = time.perf_counter()
-            model.forward_deploy(**args)
-            total += time.perf_counter() - t
-    for h in handles:
-        h.remove()
-    times["LSS geometry+pooling"] -= times["DepthNet"]
-    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
-        model.forward_deploy(**args)
-    counts = {k: sum(v.values()) for k, v in counter.get_flop_counts().items()}
-    flops = {s: sum(counts.get(k, 0) for k in keys) for s, keys in FLOP_KEYS.items()}
-    flops["LSS geometry+pooling"] -= flops["DepthNet"]
-    flops[f"decoder stack {stack}"] = flops.pop("decoder")
-    rows, accounted, accounted_flops = [], 0.0, 0
-    for stage, _ in stages:
-        if (stage in ("voxelization", "sparse encoder", "fuser") and not model.cfg.fusion
-                or stage == "MPN" and not model.cfg.use_mpn):
-            continue
-        ms = times[stage] / iters * 1e3
-        gf = flops.get(stage, 0) / 1e9
-        accounted += ms
-        accounted_flops += flops.get(stage, 0)
-        rows.append({"stage": stage, "ms": ms, "gflop": gf, "gflops_per_s": gf / (ms / 1e3) if ms else 0.0})
-    rest_ms = total / iters * 1e3 - accounted
-    rest_gf = (counts.get("Global", 0) - accounted_flops) / 1e9
-    rows.append({"stage": "head+decode (rest)", "ms": rest_ms, "gflop": rest_gf,
-                 "gflops_per_s": rest_gf / (rest_ms / 1e3) if rest_ms > 0 else 0.0})
+        flops = stage_flops(model, args)
+    rows = []
+    for stage in meter.stages:
+        ms = sum(r[stage] for r in runs) / iters * 1e3
+        gf = flops[stage] / 1e9
+        rows.append({"stage": stage, "ms": ms, "gflop": gf, "gflops_per_s": gf / (ms / 1e3) if ms > 0 else 0.0})
     return rows
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="benchmarks/fps.py", description=__doc__,
+def main(argv=None, prog: str = "benchmarks/fps.py") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", help="exported model directory (from export/to_onnx.py)")
     ap.add_argument("--config", default=None, help="preset to export with random weights (default nuscenes_fusion)")
     ap.add_argument("--backends", default="torch,ts,ort,official",
                     help="comma-separated, of " + ", ".join(BACKEND_NAMES))
-    ap.add_argument("--int8-model", help="int8 directory for ort-int8 (default: the one beside --model)")
+    ap.add_argument("--int8-model",
+                    help="int8 directory for ort-int8 / openvino-int8 (default: the one beside --model)")
     ap.add_argument("--warmup", type=int, default=None)
     ap.add_argument("--iters", type=int, default=None)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -245,7 +188,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rss-probe", action="store_true",
                     help="skip the per-backend peak-RSS probes (one fresh process per backend)")
     ap.add_argument("--no-eager-stages", action="store_true",
-                    help="skip the PyTorch eager stage breakdown (the ONNX Runtime stage tables still run)")
+                    help="skip the PyTorch eager stage breakdown (the runtime stage tables still run)")
+    ap.add_argument("--geometry-cache", choices=("on", "both"), default="on",
+                    help="both: also time every runtime backend making the LSS plan in every run")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-inputs", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -261,11 +206,17 @@ def main(argv=None) -> int:
                  f"(this CPU's vector extensions: {', '.join(vector_extensions()) or 'unknown'})")
     if unknown:
         ap.error(f"unknown backend(s) {sorted(unknown)}")
+    if args.geometry_cache == "both":
+        backends += [b + NOCACHE for b in backends if b in ONNX_BACKENDS]
     torch.set_num_threads(args.threads)
     tmp = None
     if args.model:
-        md = ModelDir.open(args.model)
-        cfg = get_config(md.manifest["config"])
+        try:
+            md = ModelDir.open(args.model)
+        except ModelDirError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        cfg = resolve_config(md.manifest["config"])
         weights = md.manifest.get("weights", {})
         if weights.get("init") != "random" and ({"torch", "official"} & set(backends)):
             print("note: eager backends need the checkpoint's weights; rebuilding with the manifest's "
@@ -279,7 +230,7 @@ def main(argv=None) -> int:
 
         print(f"exporting {cfg.name} with random weights (seed {seed}) ...", flush=True)
         export_model(config=cfg, init="random", seed=seed, out=Path(tmp.name) / cfg.name,
-                     precision="int8" if "ort-int8" in backends else "fp32")
+                     precision="int8" if set(INT8_BACKENDS) & set(backends) else "fp32")
         tmp_dir = Path(tmp.name) / cfg.name
         md = ModelDir.open(tmp_dir)
     model = stripped = None
@@ -287,9 +238,15 @@ def main(argv=None) -> int:
         model = admap.build_model(cfg, seed=seed).eval()
         stripped = strip_for_deploy(model)[0]
     names = [s["name"] for s in md.manifest["inputs"]]
-    int8 = int8_dir(md, args.int8_model) if "ort-int8" in backends else None
-    if "ort-int8" in backends and int8 is None:
-        ap.error(f"ort-int8: no int8 directory beside {md.path} (export with --precision int8, or --int8-model)")
+    wants_int8 = sorted(set(INT8_BACKENDS) & set(backends))
+    try:
+        int8 = int8_dir(md, args.int8_model) if wants_int8 else None
+    except ModelDirError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if wants_int8 and int8 is None:
+        ap.error(f"{', '.join(wants_int8)}: no int8 directory beside {md.path} (export with --precision int8, "
+                 "or --int8-model)")
     runners = {b: make_runner(b, md, model, stripped, names, args.threads, int8) for b in backends}
 
     if args.probe:
@@ -327,10 +284,11 @@ def main(argv=None) -> int:
     if not args.no_rss_probe:
         with tempfile.TemporaryDirectory() as d:
             np.savez(Path(d) / "inputs.npz", **inputs)
-            probes = {b: rss_probe(b, md.path, args.threads, Path(d) / "inputs.npz", int8 if b == "ort-int8" else None)
-                      for b in runners}
-    ort_stages = {b: ort_stage_breakdown(int8 if b == "ort-int8" else md, inputs, args.threads, max(1, iters // 2))
-                  for b in backends if b in ORT_BACKENDS}
+            probes = {b: rss_probe(b, md.path, args.threads, Path(d) / "inputs.npz",
+                                   int8 if b in INT8_BACKENDS else None) for b in runners if NOCACHE not in b}
+    runtime_stages = {b: runtime_stage_breakdown(b, int8 if b in INT8_BACKENDS else md, inputs, args.threads,
+                                                 max(1, iters // 2))
+                      for b in backends if b in PROFILED_BACKENDS}
     gemm = gemm_gflops()
     stages = [] if args.no_eager_stages else stage_breakdown(stripped, inputs, max(1, iters // 2))
     total_gf = sum(r["gflop"] for r in stages)
@@ -338,7 +296,7 @@ def main(argv=None) -> int:
     res = {"config": cfg.name, "weights": "random (seeded)" if md.manifest["weights"].get("init") == "random"
            else md.manifest["weights"], "warmup": warmup, "iters": iters, "threads": args.threads,
            "method": __doc__.split("Method (printed with the results):")[1].split("Backends:")[0].strip(),
-           "backends": {}, "gemm_gflops_per_s": gemm, "stages": stages, "ort_stages": ort_stages,
+           "backends": {}, "gemm_gflops_per_s": gemm, "stages": stages, "runtime_stages": runtime_stages,
            "total_gflop": total_gf,
            "floor_ms": floor_ms,
            "machine": {**machine(), "onnxruntime": __import__("onnxruntime").__version__,
@@ -357,6 +315,10 @@ def main(argv=None) -> int:
                               "rss_while_running_mb": rss.peak.get(b, 0.0),
                               "model_ratio_to_torch": mdl["mean_ms"] / base if base else None,
                               "e2e_over_floor": e2e["mean_ms"] / floor_ms if floor_ms else None}
+        planner = getattr(runners[b], "geometry", None)
+        if planner is not None:
+            res["backends"][b]["geometry"] = {"plan_ms": planner.last_plan_s * 1e3, "cache": planner.cache,
+                                              "hits": planner.hits, "misses": planner.misses}
     print_table(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))
@@ -372,14 +334,18 @@ def print_table(res: dict) -> None:
           f"{res['iters']} timed runs after {res['warmup']} warm-up, {res['threads']} threads")
     print(f"CPU: {res['machine']['cpu']}, vector extensions: {', '.join(res['machine']['vector_extensions'])}")
     print("Method: " + " ".join(res["method"].split()))
-    hdr = (f"{'backend':<10}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}"
+    hdr = (f"{'backend':<22}{'mean':>9}{'median':>9}{'p90':>9}{'p99':>9}{'FPS':>8}{'e2e mean':>10}"
            f"{'e2e FPS':>9}{'peak RSS':>10}{'x torch':>9}")
     print("\nlatency (ms)\n" + hdr)
     for b, r in res["backends"].items():
         m, e = r["model"], r["end_to_end"]
         ratio = f"{r['model_ratio_to_torch']:.2f}" if r["model_ratio_to_torch"] else "-"
-        print(f"{b:<10}{m['mean_ms']:9.1f}{m['median_ms']:9.1f}{m['p90_ms']:9.1f}{m['p99_ms']:9.1f}"
+        print(f"{b:<22}{m['mean_ms']:9.1f}{m['median_ms']:9.1f}{m['p90_ms']:9.1f}{m['p99_ms']:9.1f}"
               f"{m['fps']:8.2f}{e['mean_ms']:10.1f}{e['fps']:9.2f}{_mb(r['peak_rss_mb']):>10}{ratio:>9}")
+    plans = {b: r["geometry"] for b, r in res["backends"].items() if r.get("geometry")}
+    if plans:
+        print("LSS cell plan (geometry graph + planning), ms per plan: "
+              + ", ".join(f"{b} {g['plan_ms']:.1f} ({g['misses']} made, {g['hits']} reused)" for b, g in plans.items()))
     print(f"\nstage breakdown (PyTorch eager deploy model); GEMM rate {res['gemm_gflops_per_s']:.1f} GFLOP/s"
           + ("" if res["stages"] else ": skipped (--no-eager-stages)"))
     print(f"{'stage':<24}{'ms':>9}{'GFLOP':>9}{'GFLOP/s':>10}")
@@ -389,17 +355,7 @@ def print_table(res: dict) -> None:
     for b, r in res["backends"].items():
         if r["e2e_over_floor"] is not None:
             print(f"  {b}: end-to-end / floor = {r['e2e_over_floor']:.2f}")
-    tables = res.get("ort_stages") or {}
-    if tables:
-        names = list(tables)
-        print("\nstage breakdown (ONNX Runtime per-node profile), ms" + (", speedup vs ort" if "ort" in tables else ""))
-        print(f"{'stage':<24}" + "".join(f"{b:>10}" for b in names)
-              + "".join(f"{'x ' + b:>12}" for b in names if b != "ort" and "ort" in tables))
-        for i, row in enumerate(tables[names[0]]):
-            ms = [tables[b][i]["ms"] for b in names]
-            ratios = [tables["ort"][i]["ms"] / tables[b][i]["ms"] if tables[b][i]["ms"] > 0 else 0.0
-                      for b in names if b != "ort" and "ort" in tables]
-            print(f"{row['stage']:<24}" + "".join(f"{v:10.1f}" for v in ms) + "".join(f"{v:12.2f}" for v in ratios))
+    print_runtime_stages(res.get("runtime_stages") or {})
     if "ort" in res["backends"]:
         base = res["backends"]["ort"]
         for b, r in res["backends"].items():
@@ -410,6 +366,45 @@ def print_table(res: dict) -> None:
     if "official" in res["backends"] and "torch" in res["backends"]:
         o, t = res["backends"]["official"]["model"]["mean_ms"], res["backends"]["torch"]["model"]["mean_ms"]
         print(f"  stripped / official-style latency = {t / o:.2f}")
+
+
+def print_runtime_stages(tables: dict) -> None:
+    """The runtime backends' stage tables side by side (ms per run, speedup vs ort where it
+    ran), the rows outside the stages and each table's attributed share below the stages."""
+    if not tables:
+        return
+    names = list(tables)
+    vs = [b for b in names if b != "ort"] if "ort" in tables else []
+    ms = {b: {r["stage"]: r["ms"] for r in t["stages"]} for b, t in tables.items()}
+    rows = list(dict.fromkeys(r for b in names for r in ms[b]))
+    rows = [r for r in rows if r not in NOT_STAGES] + [r for r in NOT_STAGES if r in rows]
+    profiles: dict[str, list[str]] = {}
+    for b, t in tables.items():
+        profiles.setdefault(t["profile"], []).append(b)
+    print("\nstage breakdown (" + "; ".join(f"{', '.join(bs)}: {p}" for p, bs in profiles.items())
+          + "; runs after the first), ms per run" + (", speedup vs ort" if vs else ""))
+    print(f"{'stage':<24}" + "".join(f"{b:>14}" for b in names) + "".join(f"{'x ' + b:>16}" for b in vs))
+
+    def line(label: str, values: dict) -> None:
+        got = [values.get(b) for b in names]
+        ratios = [values["ort"] / values[b] if values.get(b) and values.get("ort") else None for b in vs]
+        print(f"{label:<24}" + "".join(f"{v:14.2f}" if v is not None else f"{'-':>14}" for v in got)
+              + "".join(f"{v:16.2f}" if v else f"{'-':>16}" for v in ratios))
+
+    for r in rows:
+        line(r, {b: ms[b][r] for b in names if r in ms[b]})
+    line("run (profiled)", {b: t["run_ms"] for b, t in tables.items()})
+    print(f"{'attributed share':<24}" + "".join(f"{t['attributed_share']:13.1%} " for t in tables.values()))
+    for b, t in tables.items():
+        note = []
+        if t["attributed_share"] < ATTRIBUTED_SHARE_TARGET:
+            note.append(f"below {ATTRIBUTED_SHARE_TARGET:.0%} on named stages")
+        if t["mapped_by_neighbour_ms"] > 0:
+            note.append(f"{t['mapped_by_neighbour_ms']:.2f} ms of layers staged by their graph neighbours")
+        if t["unmapped_top"]:
+            note.append("unmapped: " + ", ".join(f"{u['node']} {u['ms']:.2f} ms" for u in t["unmapped_top"]))
+        if note:
+            print(f"  {b}: " + "; ".join(note))
 
 
 def _mb(v) -> str:

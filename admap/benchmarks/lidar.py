@@ -1,16 +1,13 @@
 """Lidar branch benchmark: voxelization and sparse encoder, PyTorch vs ONNX Runtime vs spconv
 (the library behind ``benchmarks/lidar.py``).
 
-Two synthetic nuScenes-like 10-sweep clouds (columns x, y, z, intensity, time lag):
-``street``, a 32-beam spinning lidar over a street (ground rings, building facades with
-gaps, parked cars, poles; ego moving forward; 257k points, 58 % in range, 26k voxels), and
-``cluttered``, the same plus vegetation clumps (347k points, 69 % in range, 83k voxels: the
-point and voxel counts of a real nuScenes 10-sweep reference cloud, 349k points and 77k
-voxels, with about twice its ~20 GFLOP of encoder work, since the clumps give each voxel more
-active neighbours). With flat ground and the HDL-32E beam pattern about two thirds of the returns
-land in the 30 m x 60 m range, more than the third of a real nuScenes sweep. Each cloud is
-voxelized and encoded with the paper-size ADMap config (one set of weights, BN calibrated on
-the street cloud) by
+Two nuScenes-like 10-sweep clouds (columns x, y, z, intensity, time lag): ``street``, the lidar
+sweep stack of the synthetic frame of the run's seed (:mod:`admap.data.synthetic.lidar`, the
+one lidar simulator: a 32-beam spinning lidar over a road with walls and poles, ego moving),
+and ``cluttered``, the same plus vegetation clumps (:func:`add_clutter`), which give each voxel
+more active neighbours, as real clouds have. Each cloud is voxelized and encoded with the lidar
+branch of the ``nuscenes_fusion`` preset (one set of weights, BN calibrated on the street
+cloud) by
 
 * ours, eager PyTorch (the eager formulation: ``LidarBranch.voxel_features``, i.e. voxel
   means, and the plane-span grouped encoder of ``admap.modeling.kernels.planned_matmul``);
@@ -48,112 +45,40 @@ import numpy as np
 import torch
 
 from admap.benchmarks.common import machine
+from admap.config.presets import PRESETS
+from admap.data.synthetic import generate_frame
+from admap.data.synthetic.cameras import LIDAR_TRANSLATION
 from admap.deploy.memory import PeakRSS
 from admap.deploy.onnx_export import export_onnx_graph
 from admap.deploy.strip import set_exportable
 from admap.modeling import kernels
 from admap.modeling.lidar.branch import LidarBranch
-from admap.modeling.lidar.sparse_conv import (SparseConv3d, SubMConv3d, TapPlan, plane_span_group,
-                                              strided_output_coords, tap_rules)
+from admap.modeling.lidar.sparse_conv import (
+    SparseConv3d,
+    SubMConv3d,
+    TapPlan,
+    plane_span_group,
+    strided_output_coords,
+    tap_rules,
+)
 from admap.modeling.lidar.sparse_encoder import SparseBasicBlock, SparseSequential
 
-VOXELIZE = dict(max_num_points=10, point_cloud_range=[-15.0, -30.0, -5.0, 15.0, 30.0, 3.0],
-                voxel_size=[0.15, 0.15, 0.2], max_voxels=[90000, 120000])
-BACKBONE = dict(in_channels=5, sparse_shape=[200, 400, 41], output_channels=128, base_channels=16,
-                order=["conv", "norm", "act"],
-                encoder_channels=[[16, 16, 32], [32, 32, 64], [64, 64, 128], [128, 128]],
-                encoder_paddings=[[0, 0, 1], [0, 0, 1], [0, 0, [1, 1, 0]], [0, 0]],
-                block_type="basicblock")
-
-# HDL-32E beam elevations (degrees), as on the nuScenes car.
-ELEVATIONS = np.linspace(-30.67, 10.67, 32)
+CONFIG = PRESETS["nuscenes_fusion"]
 
 
-def _ray_boxes(origin, dirs, boxes):
-    """Nearest hit distance of rays against axis-aligned boxes (inf where no hit)."""
-    best = np.full(len(dirs), np.inf)
-    inv = 1.0 / np.where(np.abs(dirs) < 1e-9, 1e-9, dirs)
-    for lo, hi in boxes:
-        t1 = (lo - origin) * inv
-        t2 = (hi - origin) * inv
-        tmin = np.minimum(t1, t2).max(axis=1)
-        tmax = np.maximum(t1, t2).min(axis=1)
-        hit = (tmax >= np.maximum(tmin, 0.0)) & (tmin > 0.5)
-        best = np.where(hit & (tmin < best), tmin, best)
-    return best
-
-
-def _street(rng: np.random.Generator, height: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Axis-aligned boxes of a street scene: facades, cars, poles, fences, trees."""
-    boxes = []
-
-    def box(x0, x1, y0, y1, z1, z0=-height):
-        boxes.append((np.array([min(x0, x1), min(y0, y1), z0]), np.array([max(x0, x1), max(y0, y1), z1])))
-
-    for side in (-1, 1):
-        y = -90.0
-        while y < 110.0:
-            length, setback = rng.uniform(10, 30), rng.uniform(16, 24)
-            box(side * setback, side * (setback + 12), y, y + length, rng.uniform(6, 25))
-            y += length + rng.uniform(0, 8)
-        for y in np.arange(-50, 70, rng.uniform(6, 9)):
-            if rng.random() < 0.6:
-                x0 = side * rng.uniform(4.5, 6.5)
-                box(x0 - 0.9, x0 + 0.9, y, y + 4.4, -height + 1.6)
-        for y in np.arange(-55, 75, 15.0):
-            box(side * 7.9, side * 8.1, y, y + 0.2, 5.0)
-        for y in np.arange(-60, 80, 12.0):
-            if rng.random() < 0.5:
-                box(side * 10.0, side * 10.3, y, y + rng.uniform(3, 9), -height + 1.2)
-            if rng.random() < 0.4:
-                box(side * 8.5, side * 11.5, y + 4, y + 7, 6.0, z0=2.5)
-    for y0 in (48.0, -52.0):
-        box(-60, 60, y0, y0 + np.sign(y0) * 10, 20.0)
-    for side in (-1, 1):
-        box(side * 60, side * 70, -120, 120, 30.0)
-    return boxes
-
-
-def synth_cloud(seed: int = 0, sweeps: int = 10, azimuth_steps: int = 1084,
-                speed: float = 8.0) -> np.ndarray:
-    """(N, 5) float32 cloud in the current lidar frame: x, y, z, intensity, time lag.
-
-    A 32-beam lidar 1.84 m above the road spins at 20 Hz while the ego drives along +y;
-    each older sweep is expressed in the current frame (shifted back) with its time lag.
-    Rays below -22 degrees hit the ego car and are removed, 5 % of returns are dropped.
-    """
-    rng = np.random.default_rng(seed)
-    height = 1.84
-    boxes = _street(rng, height)
-    el = np.deg2rad(ELEVATIONS[ELEVATIONS > -22.0])
-    clouds = []
-    for k in range(sweeps):
-        dt = 0.05 * k
-        origin = np.array([0.0, -speed * dt, 0.0])
-        az = np.linspace(-np.pi, np.pi, azimuth_steps, endpoint=False) + rng.uniform(0, 0.005)
-        a, e = np.meshgrid(az, el, indexing="ij")
-        dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
-        t_ground = np.where(dirs[:, 2] < -1e-6, -height / np.minimum(dirs[:, 2], -1e-6), np.inf)
-        t = np.minimum(t_ground, _ray_boxes(origin, dirs, boxes))
-        keep = (t < 100.0) & (rng.random(len(t)) > 0.05)
-        t = t[keep] + rng.normal(0, 0.02, keep.sum())
-        pts = origin + dirs[keep] * t[:, None]
-        intensity = rng.uniform(0, 255, len(pts))
-        clouds.append(np.column_stack([pts, intensity, np.full(len(pts), dt)]))
-    return np.concatenate(clouds).astype(np.float32)
+def street_cloud(seed: int) -> np.ndarray:
+    """The lidar sweep stack of the synthetic frame ``seed`` (the frame the FPS harness times)."""
+    return generate_frame(seed).points
 
 
 def add_clutter(cloud: np.ndarray, n: int, seed: int = 1) -> np.ndarray:
     """``cloud`` plus ``n`` returns from vegetation and small clutter: Gaussian clumps
-    (sigma 0.2 m) around 1000 centres spread over the range, time lags over the sweeps.
-
-    The street cloud alone packs ~6 points per voxel; real nuScenes 10-sweep clouds spread
-    much more (the reference cloud: 349k points, 77k voxels). With ``n = 90000`` the cloud has
-    347k points and ~83k voxels, and the encoder does ~38 GFLOP (19 G multiply-adds) of
-    useful work, close to that reference.
-    """
+    (sigma 0.2 m) around 1000 centres spread over the range, time lags over the sweeps. Real
+    10-sweep clouds spread over more voxels than the street alone, with more active neighbours
+    per voxel; the run prints the point and voxel counts of both clouds."""
     rng = np.random.default_rng(seed)
-    lo, hi = np.array([-15.0, -30.0, -1.84]), np.array([15.0, 30.0, 1.2])
+    r = CONFIG.lidar_range  # clumps from the ground (the lidar's mounting height below it) to 1.2 m above the sensor
+    lo, hi = np.array([r[0], r[1], -LIDAR_TRANSLATION[2]]), np.array([r[3], r[4], 1.2])
     centres = rng.uniform(lo, hi, (1000, 3))
     xyz = centres[rng.integers(0, len(centres), n)] + rng.normal(0, 0.2, (n, 3))
     extra = np.column_stack([xyz, rng.uniform(0, 255, n), 0.05 * rng.integers(0, 10, n)])
@@ -411,11 +336,11 @@ def spconv_fns(branch, points, feats, coords) -> tuple | str:
     try:
         import spconv
         from spconv.pytorch.utils import PointToVoxel
-    except Exception as exc:  # noqa: BLE001 - any import failure skips the column
+    except Exception as exc:  # any import failure skips the column
         return f"not importable ({type(exc).__name__}: {exc})"
-    p2v = PointToVoxel(vsize_xyz=VOXELIZE["voxel_size"], coors_range_xyz=VOXELIZE["point_cloud_range"],
-                       num_point_features=points.shape[1], max_num_voxels=VOXELIZE["max_voxels"][1],
-                       max_num_points_per_voxel=VOXELIZE["max_num_points"])
+    p2v = PointToVoxel(vsize_xyz=list(CONFIG.lidar_voxel_size), coors_range_xyz=list(CONFIG.lidar_range),
+                       num_point_features=points.shape[1], max_num_voxels=CONFIG.max_voxels[1],
+                       max_num_points_per_voxel=CONFIG.max_points_per_voxel)
     run = spconv_encoder(branch.backbone)
 
     def encode():
@@ -429,7 +354,7 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
     """All columns for one cloud; returns its result dict and the ONNX sessions (opened on
     the first cloud and reused: the graphs are dynamic in points and voxels)."""
     points = torch.from_numpy(cloud)
-    lo, hi = np.array(VOXELIZE["point_cloud_range"][:3]), np.array(VOXELIZE["point_cloud_range"][3:])
+    lo, hi = np.array(CONFIG.lidar_range[:3]), np.array(CONFIG.lidar_range[3:])
     res: dict = {"points": len(cloud),
                  "points_in_range": int(((cloud[:, :3] >= lo) & (cloud[:, :3] < hi)).all(1).sum())}
     with torch.no_grad():
@@ -461,7 +386,7 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
     res["encoder_gemms_only_ms"] = rows["encoder"].pop("gemms")["best"]
     bev = rows["encoder"]["ours_torch"]["out"]
     res["voxels"] = int(feats.shape[0])
-    res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == VOXELIZE["max_num_points"]).sum())
+    res["points_per_voxel_at_cap"] = int((branch.voxelize(points)[2] == CONFIG.max_points_per_voxel).sum())
     if "ours_ort" in rows["voxelize"]:
         of, oc = rows["voxelize"]["ours_ort"]["out"]
         res["ort_voxel_coords_equal"] = bool(np.array_equal(oc, coords.numpy()))
@@ -497,8 +422,8 @@ def bench_cloud(branch: LidarBranch, cloud: np.ndarray, args, sessions=None) -> 
     return res, sessions
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None, prog: str = "benchmarks/lidar.py") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2, help="intra-op threads for all three")
     ap.add_argument("--repeat", type=int, default=7,
                     help="timed rounds after a warm-up, every backend once per round (best and median kept)")
@@ -515,10 +440,10 @@ def main(argv=None) -> int:
         ap.error(f"unknown cloud(s) {unknown}; choose from {sorted(CLOUDS)}")
 
     t0 = time.perf_counter()
-    street = synth_cloud(args.seed)
+    street = street_cloud(args.seed)
     out: dict = {"threads": args.threads, "repeat": args.repeat, "torch": torch.__version__,
                  "machine": machine(), "clouds": {}}
-    branch = LidarBranch(VOXELIZE, BACKBONE)
+    branch = LidarBranch.from_config(CONFIG)
     init_weights(branch, torch.from_numpy(street))
     sessions = None
     for name in names:
@@ -535,7 +460,7 @@ def main(argv=None) -> int:
 
 def _print(name: str, res: dict, run: dict) -> None:
     print(f"\ncloud {name!r}: {res['points']} points, {res['points_in_range']} in range, {res['voxels']} voxels "
-          f"(cap {VOXELIZE['max_voxels'][1]}, {res['points_per_voxel_at_cap']} at the point cap); "
+          f"(cap {CONFIG.max_voxels[1]}, {res['points_per_voxel_at_cap']} at the point cap); "
           f"threads={run['threads']}; torch {run['torch']}; spconv {res['spconv']}")
     cols = [("ours torch", "ours_torch"), ("ours ORT", "ours_ort"), ("spconv", "spconv")]
     head = (f"{'stage':<10}" + "".join(f"{c:>14}{'MiB':>7}" for c, _ in cols)

@@ -5,20 +5,43 @@ and ``dict(...)`` calls. :func:`parse_config_text` evaluates exactly that subset
 :mod:`ast` (any other construct becomes an opaque value that only fails when the model
 dict actually depends on it); :func:`config_from_official` maps the ``model`` dict onto
 :class:`~admap.config.presets.ADMapConfig` and rejects settings this package does not implement.
+
+The text is untrusted, so what the evaluator computes is bounded: the file's size
+(:data:`MAX_TEXT_BYTES`), every integer's bits (:data:`MAX_INT_BITS`), every value's size
+(:data:`MAX_ITEMS`: characters of a string, entries of a container counted through its
+nesting), the nesting of expressions (:data:`MAX_DEPTH`) and the work of the whole file
+(:data:`MAX_WORK`: items built, copied or compared). Operations that would allocate
+(``*``, ``+``, ``**``, ``sum``, ``round``) are checked *before* they run. Going over a limit
+is a :class:`ConfigLimitError` naming the line, for the whole file (not an opaque value).
 """
 from __future__ import annotations
 
 import ast
+import math
 import operator
 from pathlib import Path
 from typing import Any
 
+from admap.config.constants import AV2_PAD_RGB
+from admap.config.errors import ConfigError
 from admap.config.presets import AV2_CAMERAS, MAP_CLASSES, NUSCENES_CAMERAS, ADMapConfig, padded_size
 from admap.config.translate import DECOUPLED_LAYER, head_kwargs, head_training_settings, lss_kwargs
 
 
-class UnsupportedConfigError(ValueError):
+class UnsupportedConfigError(ConfigError):
     """The official config asks for something admap does not implement (or cannot read)."""
+
+
+MAX_TEXT_BYTES = 1 << 20
+MAX_INT_BITS = 4096
+MAX_ITEMS = 1 << 20
+MAX_DEPTH = 100
+MAX_WORK = 10_000_000
+MAX_ROUND_DIGITS = 1000
+
+
+class ConfigLimitError(UnsupportedConfigError):
+    """The config text asks the reader to compute more than its limits allow (module docstring)."""
 
 
 class _Opaque:
@@ -41,19 +64,107 @@ _CALLS = {"dict": dict, "list": list, "tuple": tuple, "len": len, "int": int, "f
           "min": min, "max": max, "sum": sum, "abs": abs, "round": round}
 
 
+_SEQUENCES = (str, bytes, list, tuple)
+
+
+def _short(node: ast.AST, limit: int = 60) -> str:
+    text = ast.unparse(node)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class _Evaluator:
+    """Evaluates the allowed expressions, within the limits of the module docstring."""
+
     def __init__(self, env: dict[str, Any]):
         self.env = env
+        self.depth = 0
+        self.work = 0
+        self.line: int | str = "?"
+        self._sizes: dict[int, int] = {}
+        self._keep: list = []      # the measured containers, so that their ids stay theirs
 
     def __call__(self, node: ast.AST) -> Any:
         method = getattr(self, f"_{type(node).__name__}", None)
+        line = getattr(node, "lineno", None)
+        if line is not None:
+            self.line = line
         if method is None:
-            raise UnsupportedConfigError(f"line {getattr(node, 'lineno', '?')}: "
-                                         f"{type(node).__name__} is not allowed in a config")
-        value = method(node)
+            raise UnsupportedConfigError(f"line {self.line}: {type(node).__name__} is not allowed in a config")
+        self.depth += 1
+        try:
+            if self.depth > MAX_DEPTH:
+                raise self.limit(f"expressions nested deeper than {MAX_DEPTH} levels")
+            value = method(node)
+        finally:
+            self.depth -= 1
         if isinstance(value, _Opaque):
-            raise UnsupportedConfigError(f"line {getattr(node, 'lineno', '?')}: uses {value!r}")
+            raise UnsupportedConfigError(f"line {self.line}: uses {value!r}")
+        self.charge(1)
+        self.size(value)
         return value
+
+    # ------------------------------------------------------------------ limits
+
+    def limit(self, what: str) -> ConfigLimitError:
+        return ConfigLimitError(f"config line {self.line}: {what}")
+
+    def charge(self, n: int) -> None:
+        self.work += n
+        if self.work > MAX_WORK:
+            raise self.limit(f"the file asks for more than {MAX_WORK} items of work (built, copied or compared); "
+                             "a config is evaluated within that")
+
+    def check_items(self, n: int, what: str) -> None:
+        if n > MAX_ITEMS:
+            raise self.limit(f"{what} makes a value of {n} items; a config value may hold at most {MAX_ITEMS} "
+                             "(characters of a string, entries of a container counted through its nesting)")
+
+    def size(self, v) -> int:
+        """``v``'s size in items (module docstring); checks it and the bits of an integer."""
+        if isinstance(v, int):
+            if v.bit_length() > MAX_INT_BITS:
+                raise self.limit(f"an integer of {v.bit_length()} bits; a config integer may have at most "
+                                 f"{MAX_INT_BITS}")
+            return 1
+        if isinstance(v, (str, bytes)):
+            n = max(len(v), 1)
+            self.check_items(n, "a string")
+            return n
+        if not isinstance(v, (list, tuple, dict, set, frozenset)):
+            return 1
+        known = self._sizes.get(id(v))
+        if known is not None:
+            return known
+        self.charge(len(v))
+        parts = [*v.keys(), *v.values()] if isinstance(v, dict) else v
+        n = 1 + sum(self.size(p) for p in parts)
+        self.check_items(n, f"a {type(v).__name__}")
+        self._sizes[id(v)] = n
+        self._keep.append(v)
+        return n
+
+    def check_binop(self, op: ast.operator, a, b, what: str) -> None:
+        """Refuse, before computing it, a ``*``, ``+`` or ``**`` whose result is over the limits."""
+        is_int = lambda x: isinstance(x, int)
+        if isinstance(op, ast.Mult):
+            if (isinstance(a, _SEQUENCES) and is_int(b)) or (isinstance(b, _SEQUENCES) and is_int(a)):
+                seq, times = (a, b) if is_int(b) else (b, a)
+                times = max(int(times), 0)
+                self.check_items(times * max(self.size(seq) - (not isinstance(seq, (str, bytes))), 0) + 1, what)
+                self.charge(times * len(seq))
+            elif is_int(a) and is_int(b) and a.bit_length() + b.bit_length() > MAX_INT_BITS + 1:
+                raise self.limit(f"{what} has about {a.bit_length() + b.bit_length()} bits; a config integer may "
+                                 f"have at most {MAX_INT_BITS}")
+        elif isinstance(op, ast.Add) and isinstance(a, _SEQUENCES) and type(a) is type(b):
+            self.check_items(self.size(a) + self.size(b), what)
+            self.charge(len(a) + len(b))
+        elif isinstance(op, ast.Pow) and is_int(a) and is_int(b) and b > 0 and abs(a) > 1:
+            bits = b * math.log2(abs(a))
+            if bits > MAX_INT_BITS:
+                raise self.limit(f"{what} would have about {bits:.0f} bits; a config integer may have at most "
+                                 f"{MAX_INT_BITS}")
+        elif isinstance(op, ast.Mod) and isinstance(a, (str, bytes)):
+            raise UnsupportedConfigError(f"line {self.line}: string formatting with % is not allowed in a config")
 
     def _Constant(self, n):
         return n.value
@@ -84,7 +195,9 @@ class _Evaluator:
         op = _BINOPS.get(type(n.op))
         if op is None:
             raise UnsupportedConfigError(f"line {n.lineno}: operator {type(n.op).__name__} not allowed")
-        return op(self(n.left), self(n.right))
+        left, right = self(n.left), self(n.right)
+        self.check_binop(n.op, left, right, _short(n))
+        return op(left, right)
 
     def _UnaryOp(self, n):
         op = _UNOPS.get(type(n.op))
@@ -99,6 +212,7 @@ class _Evaluator:
             if fn is None:
                 raise UnsupportedConfigError(f"line {n.lineno}: comparison not allowed")
             right = self(comp)
+            self.charge(self.size(left) + self.size(right))
             if not fn(left, right):
                 return False
             left = right
@@ -128,22 +242,54 @@ class _Evaluator:
                 kwargs.update(self(kw.value))
             else:
                 kwargs[kw.arg] = self(kw.value)
-        return _CALLS[n.func.id](*args, **kwargs)
+        name = n.func.id
+        for a in args:
+            if isinstance(a, (list, tuple, dict, str, bytes)):
+                self.charge(len(a))
+        if name == "sum":
+            return self._sum(n, *args, **kwargs)
+        if name == "round" and len(args) > 1 and isinstance(args[1], int) and abs(args[1]) > MAX_ROUND_DIGITS:
+            raise self.limit(f"{_short(n)}: round() to more than {MAX_ROUND_DIGITS} digits")
+        return _CALLS[name](*args, **kwargs)
+
+    def _sum(self, n: ast.Call, iterable, start=0):
+        """``sum`` with every addition checked as ``+`` is (numbers: at once, their bits checked after)."""
+        if isinstance(start, (int, float)) and all(type(x) in (int, float, bool) for x in iterable):
+            return sum(iterable, start)
+        total = start
+        for item in iterable:
+            self.check_binop(ast.Add(), total, item, _short(n))
+            total = total + item
+            self.size(total)
+        return total
 
 
 def parse_config_text(text: str) -> dict[str, Any]:
-    """Module-level names of an mmcv-style config, evaluated without executing code."""
+    """Module-level names of an mmcv-style config, evaluated without executing code (within
+    the limits of the module docstring: over one is a :class:`ConfigLimitError`)."""
+    size = len(text.encode("utf-8", "surrogatepass"))
+    if size > MAX_TEXT_BYTES:
+        raise ConfigLimitError(f"config text is {size} bytes; a config may be at most {MAX_TEXT_BYTES} bytes")
     try:
         tree = ast.parse(text)
     except SyntaxError as exc:
         raise UnsupportedConfigError(f"config is not valid Python: {exc}") from None
+    except (RecursionError, MemoryError, ValueError) as exc:
+        raise ConfigLimitError(f"config text is nested too deeply to parse ({type(exc).__name__})") from None
     env: dict[str, Any] = {}
     ev = _Evaluator(env)
     for stmt in tree.body:
         if isinstance(stmt, ast.Assign):
             try:
                 value = ev(stmt.value)
-            except (UnsupportedConfigError, TypeError, KeyError, IndexError, ZeroDivisionError) as exc:
+            except ConfigLimitError:
+                raise
+            except RecursionError:
+                raise ev.limit("expressions nested too deeply to evaluate") from None
+            except MemoryError:
+                raise ev.limit("out of memory while evaluating") from None
+            except (UnsupportedConfigError, TypeError, KeyError, IndexError, ZeroDivisionError, ValueError,
+                    OverflowError) as exc:
                 value = _Opaque(str(exc))
             for target in stmt.targets:
                 _bind(env, target, value)
@@ -226,7 +372,7 @@ def _image_settings(env: dict, num_cams: int, overrides: dict) -> dict:
     scale = float(overrides.pop("image_scale", scale))
     out = dict(source_image_size=source, image_scale=scale,
                image_size=tuple(overrides.pop("image_size", padded_size(source, scale, divisor))),
-               camera_names=AV2_CAMERAS if av2 else NUSCENES_CAMERAS)
+               camera_names=AV2_CAMERAS if av2 else NUSCENES_CAMERAS, image_pad_rgb=AV2_PAD_RGB if av2 else None)
     norm = env.get("img_norm_cfg")
     if isinstance(norm, dict):
         if not norm.get("to_rgb", True):
@@ -400,5 +546,8 @@ def _read(path_or_text: str | Path) -> tuple[str, str]:
         p = Path(path_or_text)
         if not p.exists():
             raise FileNotFoundError(f"config file not found: {p}")
+        if p.stat().st_size > MAX_TEXT_BYTES:
+            raise ConfigLimitError(f"{p}: config file is {p.stat().st_size} bytes; a config may be at most "
+                                   f"{MAX_TEXT_BYTES} bytes")
         return p.read_text(), p.stem
     return str(path_or_text), "official"

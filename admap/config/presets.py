@@ -2,8 +2,9 @@
 
 The presets reproduce the four published ADMap configs exactly (nuScenes / Argoverse2,
 fusion / camera-only) and the four published MapTRv2 ones (nuScenes / Argoverse2-3D, with
-and without centerlines), add ADMapv2 (ADMap with MapTRv2's auxiliary training parts; no
-published config), tiny ones for fast tests and the shipped demo model's. Official config
+and without centerlines), add the four ADMapv2 rows of the paper (each ADMap config with
+MapTRv2's auxiliary training parts; no published config), tiny ones for fast tests and the
+shipped demo model's. Official config
 files are read by :mod:`admap.config.official` and mapped onto :class:`ADMapConfig`.
 
 Two model families share the dataclass: ADMap (``decoder_layer="admap"``: IIA decoder
@@ -19,8 +20,15 @@ import json
 import math
 from dataclasses import dataclass
 
-from admap.config.constants import (AV2_CAMERAS, IMAGENET_MEAN, IMAGENET_STD, MAP_CLASSES, MAP_CLASSES_CENTERLINE,
-                                    NUSCENES_CAMERAS)
+from admap.config.constants import (
+    AV2_CAMERAS,
+    AV2_PAD_RGB,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    MAP_CLASSES,
+    MAP_CLASSES_CENTERLINE,
+    NUSCENES_CAMERAS,
+)
 
 # the MapTRv2 "w_centerline" configs add a fourth class
 DECODER_LAYERS = ("admap", "decoupled")
@@ -43,6 +51,9 @@ class ADMapConfig:
     source_image_size: tuple[int, int] = (900, 1600)
     image_scale: float = 0.5
     image_size: tuple[int, int] = (480, 800)
+    # colour the official loader pads every raw image with, bottom/right, to the source canvas
+    # before the resize (AV2: RGB (0, 0, 128), admap.data.av2); None: no canvas padding
+    image_pad_rgb: tuple[int, int, int] | None = None
     img_mean: tuple[float, float, float] = IMAGENET_MEAN
     img_std: tuple[float, float, float] = IMAGENET_STD
     # camera backbone
@@ -248,7 +259,7 @@ def _nuscenes(name: str, modality: str, mpn_test_mode: bool) -> ADMapConfig:
 
 def _av2(name: str, modality: str) -> ADMapConfig:
     return ADMapConfig(
-        name=name, modality=modality, camera_names=AV2_CAMERAS,
+        name=name, modality=modality, camera_names=AV2_CAMERAS, image_pad_rgb=AV2_PAD_RGB,
         source_image_size=(2048, 2048), image_scale=0.3, image_size=padded_size((2048, 2048), 0.3),
         pc_range=(-30.0, -15.0, -10.0, 30.0, 15.0, 10.0),
         lidar_range=(-30.0, -15.0, -5.0, 30.0, 15.0, 3.0), lidar_in_channels=4,
@@ -292,18 +303,22 @@ def _maptrv2(name: str, dataset: str, centerline: bool) -> ADMapConfig:
     if dataset == "nuscenes":
         fields.update(use_depth_loss=True)
     else:
-        fields.update(camera_names=AV2_CAMERAS, source_image_size=(2048, 2048), image_scale=0.3,
-                      image_size=padded_size((2048, 2048), 0.3), pc_range=(-30.0, -15.0, -5.0, 30.0, 15.0, 3.0),
-                      lss_voxel_size=(0.15, 0.15, 8.0), bev_h=100, bev_w=200, code_size=3,
+        fields.update(camera_names=AV2_CAMERAS, image_pad_rgb=AV2_PAD_RGB, source_image_size=(2048, 2048),
+                      image_scale=0.3, image_size=padded_size((2048, 2048), 0.3),
+                      pc_range=(-30.0, -15.0, -5.0, 30.0, 15.0, 3.0), lss_voxel_size=(0.15, 0.15, 8.0),
+                      bev_h=100, bev_w=200, code_size=3,
                       post_center_range=(-35.0, -20.0, -35.0, -20.0, 35.0, 20.0, 35.0, 20.0))
     return ADMapConfig(**fields)
 
 
-# ADMapv2: the published ADMap nuScenes fusion model plus MapTRv2's auxiliary training parts
-# (BEV segmentation on every MPN output, PV segmentation, depth supervision, one-to-many
-# queries). No config was published; the paper states k = 3. The one-to-many group has
-# k x num_vec = 150 queries (MapTRv2's 300 = 6 x 50 rule), the other aux settings are the
-# ADMap configs' own (loss_seg 4.0 / 1.0, loss_pv_seg 1.0 / 2.0, depth 3.0).
+# ADMapv2: a published ADMap model (nuScenes / Argoverse2, fusion / camera-only) plus
+# MapTRv2's auxiliary training parts (BEV segmentation on every MPN output, PV segmentation,
+# depth supervision, one-to-many queries). No config was published; the paper states k = 3.
+# The one-to-many group has k x num_vec = 150 queries (MapTRv2's 300 = 6 x 50 rule), the
+# other aux settings are the ADMap configs' own (loss_seg 4.0 / 1.0, loss_pv_seg 1.0 / 2.0,
+# depth 3.0). Depth supervision on Argoverse2 too: ADMap's AV2 train pipelines collect
+# gt_depth (and its head runs the one-to-many loss only with the depth loss on). The AV2
+# models keep ADMap's 2-D points (MapTRv2's AV2 configs are the 3-D ones).
 _ADMAPV2 = dict(num_vec_one2many=150, k_one2many=3, aux_bev_seg=True, aux_pv_seg=True,
                 use_depth_loss=True)
 
@@ -323,6 +338,10 @@ PRESETS: dict[str, ADMapConfig] = {
     "maptrv2_av2_3d_centerline": _maptrv2("maptrv2_av2_3d_centerline", "av2", centerline=True),
     "admapv2_nuscenes_fusion": _nuscenes("admapv2_nuscenes_fusion", "fusion",
                                          mpn_test_mode=False).replace(**_ADMAPV2),
+    "admapv2_nuscenes_camera": _nuscenes("admapv2_nuscenes_camera", "camera",
+                                         mpn_test_mode=True).replace(**_ADMAPV2),
+    "admapv2_av2_fusion": _av2("admapv2_av2_fusion", "fusion").replace(**_ADMAPV2),
+    "admapv2_av2_camera": _av2("admapv2_av2_camera", "camera").replace(**_ADMAPV2),
     "tiny_fusion": ADMapConfig(name="tiny_fusion", modality="fusion", **_TINY),
     "tiny_camera": ADMapConfig(name="tiny_camera", modality="camera", **_TINY),
     "tiny_maptrv2": ADMapConfig(name="tiny_maptrv2", **_TINY_MAPTRV2),
@@ -330,13 +349,3 @@ PRESETS: dict[str, ADMapConfig] = {
     "demo_fusion": ADMapConfig(name="demo_fusion", modality="fusion", **_DEMO),
 }
 
-
-def get_config(name_or_config: str | ADMapConfig | dict) -> ADMapConfig:
-    """A preset by name, a config dict, or a config as is (files: :func:`admap.config.resolve_config`)."""
-    if isinstance(name_or_config, ADMapConfig):
-        return name_or_config
-    if isinstance(name_or_config, dict):
-        return ADMapConfig.from_dict(name_or_config)
-    if name_or_config in PRESETS:
-        return PRESETS[name_or_config]
-    raise KeyError(f"unknown config {name_or_config!r}; presets: {sorted(PRESETS)}")

@@ -9,12 +9,11 @@ import json
 from pathlib import Path
 from typing import Any
 
+from admap.config.errors import ConfigError
 from admap.config.official import config_from_official
 from admap.config.presets import PRESETS, ADMapConfig
 
-
-class ConfigError(ValueError):
-    """What was given as a config is neither a preset, a config dict nor a config file."""
+__all__ = ["ConfigError", "resolve_config"]
 
 
 def resolve_config(spec: Any) -> ADMapConfig:

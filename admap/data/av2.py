@@ -11,16 +11,22 @@ split uses 4; the GT file made from it then lists those samples).
 
 Frame = what the official test pipeline hands the model:
 
-* images: the seven ring JPEGs (RGB), each padded bottom/right with the value 128 to the
-  largest height and width among them (``CustomLoadMultiViewImageFromFiles(padding=True)``:
-  2048 x 2048 for the 1550 x 2048 / 2048 x 1550 rings), so the network resize sees the
-  official 2048 x 2048 canvas; padding moves no pixel, the intrinsics stay those of the file;
+* images: the seven ring JPEGs (RGB), each padded bottom/right to the largest height and
+  width among them (``CustomLoadMultiViewImageFromFiles(padding=True)``: 2048 x 2048 for the
+  1550 x 2048 / 2048 x 1550 rings), so the network resize sees the official 2048 x 2048
+  canvas; padding moves no pixel, the intrinsics stay those of the file. The padding colour
+  is RGB (0, 0, 128), not grey: the official loader pads the BGR image that ``mmcv.imread``
+  returns with ``mmcv.impad(..., pad_val=128)``, which hands OpenCV's ``copyMakeBorder`` the
+  scalar 128, i.e. the colour (128, 0, 0, 0): blue 128, green and red 0 (:data:`PAD_RGB`);
 * calibration: the lidar frame is the ego frame (``lidar2ego`` = identity),
-  ``camera2ego = inv(extrinsics)``, ``intrinsics = K``;
+  ``camera2ego = inv(extrinsics)``, ``intrinsics = K`` (``intrinsics`` in the converters'
+  files, ``cam_intrinsics`` where ADMap's dataset reads it);
 * points: the sweep's ``.feather`` columns x, y, z, intensity (ego frame, ``load_dim=4``),
   plus a zero time-lag column to make the N x 5 frame layout (the av2 models read 4
-  channels). Reading feather files needs ``pyarrow`` (``pip install 'admap[av2]'``); frames
-  without points (camera-only models) do not.
+  channels), then ``CustomPointsRangeFilter`` with ``point_cloud_range`` (default the AV2
+  configs' ``[-30, -15, -5, 30, 15, 3]``; strict on both sides, :mod:`admap.data.points_range`).
+  Reading feather files needs ``pyarrow`` (``pip install 'admap[av2]'``); frames without
+  points (camera-only models) do not.
 
 Without an info file, :meth:`AV2Dataset.from_logs` builds the same sample dicts from the
 sensor dataset's own files, as the converter does with the av2 API: one sample per lidar
@@ -36,25 +42,33 @@ from pathlib import Path
 
 import numpy as np
 
-from admap.config.constants import AV2_CAMERAS
+from admap.config.constants import AV2_CAMERAS, AV2_PAD_RGB
 from admap.data.frame import FrameError, SensorFrame, check_rigid, rigid_inverse
-from admap.data.nuscenes import InfoSamples, array, field, load_infos, quaternion_matrix, read_image, resolve, rigid
+from admap.data.info_files import InfoSamples, array, field, load_infos, quaternion_matrix, read_image, resolve, rigid
+from admap.data.points_range import AV2_POINT_CLOUD_RANGE, check_range, points_range_filter
 
-PAD_VALUE = 128
+PAD_VALUE = 128                 # the config's pad_val, as mmcv passes it to OpenCV (a scalar)
+PAD_RGB = AV2_PAD_RGB           # what that scalar paints on the BGR image, in RGB order: (0, 0, PAD_VALUE)
+INTRINSICS_KEYS = ("intrinsics", "cam_intrinsics")
+VARIANTS = {"intrinsics": INTRINSICS_KEYS, "annotation": ("annotation",), "lidar_path": ("lidar_path", "lidar_fpath")}
 LIDAR_COLUMNS = ("x", "y", "z", "intensity")
 MAX_RING_SYNC_NS = 25_000_000
 
 
-def pad_images(images: Mapping[str, np.ndarray], value: int = PAD_VALUE) -> dict[str, np.ndarray]:
-    """Every image padded bottom/right with ``value`` to the largest height and width (``mmcv.impad``)."""
-    h = max(i.shape[0] for i in images.values())
-    w = max(i.shape[1] for i in images.values())
+def pad_images(images: Mapping[str, np.ndarray], value=PAD_RGB,
+               size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+    """Every RGB image padded bottom/right to the largest height and width (at least ``size``,
+    e.g. a config's ``source_image_size``, for frames that arrive unpadded) with the colour
+    ``value`` (default :data:`PAD_RGB`, the official loader's padding; module docstring)."""
+    h = max([i.shape[0] for i in images.values()] + ([int(size[0])] if size else []))
+    w = max([i.shape[1] for i in images.values()] + ([int(size[1])] if size else []))
     out = {}
     for name, img in images.items():
         if img.shape[:2] == (h, w):
             out[name] = img
             continue
-        canvas = np.full((h, w, img.shape[2]), value, dtype=img.dtype)
+        canvas = np.empty((h, w, img.shape[2]), dtype=img.dtype)
+        canvas[...] = np.asarray(value, dtype=img.dtype)
         canvas[:img.shape[0], :img.shape[1]] = img
         out[name] = canvas
     return out
@@ -78,7 +92,7 @@ def read_lidar_feather(path: Path, where: str) -> np.ndarray:
     """An av2 sweep file -> N x 5 float32 (x, y, z, intensity, 0)."""
     table = read_feather(path, where, LIDAR_COLUMNS)
     cols = [np.asarray(table[c], dtype=np.float32) for c in LIDAR_COLUMNS]
-    return np.stack(cols + [np.zeros_like(cols[0])], axis=1)
+    return np.stack([*cols, np.zeros_like(cols[0])], axis=1)
 
 
 def _poses(table: Mapping[str, np.ndarray], where: str) -> list[np.ndarray]:
@@ -95,8 +109,8 @@ def log_infos(log_dir: Path, camera_names: Sequence[str] = AV2_CAMERAS,
     cal = log_dir / "calibration"
     intr = read_feather(cal / "intrinsics.feather", "intrinsics",
                         ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px"))
-    ext = read_feather(cal / "egovehicle_SE3_sensor.feather", "egovehicle_SE3_sensor", ("sensor_name",) + pose_cols)
-    city = read_feather(log_dir / "city_SE3_egovehicle.feather", "city_SE3_egovehicle", ("timestamp_ns",) + pose_cols)
+    ext = read_feather(cal / "egovehicle_SE3_sensor.feather", "egovehicle_SE3_sensor", ("sensor_name", *pose_cols))
+    city = read_feather(log_dir / "city_SE3_egovehicle.feather", "city_SE3_egovehicle", ("timestamp_ns", *pose_cols))
     ego_SE3_sensor = dict(zip([str(n) for n in ext["sensor_name"]], _poses(ext, "egovehicle_SE3_sensor")))
     city_SE3_ego = dict(zip([int(t) for t in city["timestamp_ns"]], _poses(city, "city_SE3_egovehicle")))
     cams = {}
@@ -133,8 +147,11 @@ class AV2Dataset(InfoSamples):
     """The samples of one av2 info pickle under the av2 data root ``root`` (or, with ``infos``,
     of sample dicts made elsewhere, e.g. :meth:`from_logs`)."""
 
+    variants = VARIANTS
+
     def __init__(self, root, info_path, camera_names: Sequence[str] = AV2_CAMERAS, load_interval: int = 1,
-                 pad: bool = True, infos: list[dict] | None = None):
+                 pad: bool = True, infos: list[dict] | None = None,
+                 point_cloud_range: Sequence[float] | None = AV2_POINT_CLOUD_RANGE):
         self.root = Path(root)
         if not self.root.is_dir():
             raise FrameError("root", f"{self.root} is not a directory (the Argoverse 2 data root)")
@@ -144,6 +161,7 @@ class AV2Dataset(InfoSamples):
         self._set_infos(infos, "samples", load_interval)
         self.camera_names = tuple(camera_names)
         self.pad = pad
+        self.point_cloud_range = None if point_cloud_range is None else check_range(point_cloud_range)
 
     @classmethod
     def from_logs(cls, root, split: str = "val", camera_names: Sequence[str] = AV2_CAMERAS,
@@ -167,7 +185,8 @@ class AV2Dataset(InfoSamples):
                 have = sorted(cams) if isinstance(cams, Mapping) else type(cams).__name__
                 raise FrameError(at, f"camera missing from the info file (it has {have})")
             cam = cams[name]
-            intr[name] = array(field(cam, "intrinsics", at), f"{at}.intrinsics", (3, 3))
+            k, k_name = self.variant_field(cam, "intrinsics", at)
+            intr[name] = array(k, f"{at}.{k_name}", (3, 3))
             ego2cam = check_rigid(array(field(cam, "extrinsics", at), f"{at}.extrinsics", (4, 4)),
                                   f"{at}.extrinsics")
             c2e[name] = rigid_inverse(ego2cam)
@@ -177,9 +196,12 @@ class AV2Dataset(InfoSamples):
             images = pad_images(images)
         points = np.zeros((0, 5), np.float32)
         if with_points:
-            key_name = "lidar_path" if "lidar_path" in info else "lidar_fpath"
-            path = resolve(self.root, field(info, key_name, where), f"{where}.{key_name}")
-            points = read_lidar_feather(path, f"{where}.{key_name}")
+            points = points_range_filter(self.points_unfiltered(info, where), self.point_cloud_range)
         frame = SensorFrame(images=images, intrinsics=intr, camera2ego=c2e, lidar2ego=np.eye(4), points=points,
                             frame_id=str(info["token"]))
         return frame.validate(required_cameras=self.camera_names)
+
+    def points_unfiltered(self, info: Mapping, where: str) -> np.ndarray:
+        """The sample's sweep as N x 5 float32, before the range filter."""
+        path, key_name = self.variant_field(info, "lidar_path", where)
+        return read_lidar_feather(resolve(self.root, path, f"{where}.{key_name}"), f"{where}.{key_name}")

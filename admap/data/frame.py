@@ -23,6 +23,7 @@ import numpy as np
 
 from admap.config.constants import MAP_CLASSES_CENTERLINE
 from admap.config.constants import NUSCENES_CAMERAS as CAMERA_NAMES
+from admap.data.image_stream import ImageStreamError, check_image_stream
 
 POINT_DIMS = 5
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
@@ -271,8 +272,14 @@ def encode_image(img: np.ndarray, image_format: str = "jpg", jpeg_quality: int =
 
 
 def decode_image(data: bytes, where: str) -> np.ndarray:
+    """RGB uint8 (H, W, 3) of a JPEG or PNG; :class:`FrameError` for any other format and for a
+    corrupt or truncated stream (checked first: the decoders only warn and fill it in grey)."""
     import cv2
 
+    try:
+        check_image_stream(data)
+    except ImageStreamError as exc:
+        raise FrameError(where, f"not a readable JPEG or PNG image ({exc})") from None
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None:
         raise FrameError(where, "not a readable JPEG or PNG image")

@@ -9,7 +9,7 @@ read with :mod:`admap.data.safe_pickle` and, as the official dataset does, order
 Frame = what the ADMap fusion test pipeline hands the model:
 
 * images: the six ``cams[*].data_path`` JPEGs (RGB);
-* calibration: ``intrinsics`` = ``cam_intrinsic``; ``camera2ego`` = ``sensor2ego_*`` and
+* calibration: ``intrinsics`` = ``cam_intrinsic`` (ADMap: ``camera_intrinsics``); ``camera2ego`` = ``sensor2ego_*`` and
   ``lidar2ego`` = ``lidar2ego_*`` (quaternions w, x, y, z), the matrices the official
   ``get_data_info`` gives the LSS view transform. ``camera2ego="sensor2lidar"`` builds
   ``camera2ego = lidar2ego @ sensor2lidar`` instead, so that ``frame.lidar2image`` is exactly
@@ -22,94 +22,73 @@ Frame = what the ADMap fusion test pipeline hands the model:
   (``sensor2lidar_rotation`` / ``_translation``) and column 4 set to the time lag
   ``(timestamp - sweep timestamp) / 1e6`` s. Fewer sweeps: all of them, no padding; none:
   ``sweeps_num`` copies of the key frame with its close points removed (lag 0). More: the
-  first ``sweeps_num`` (the loader's ``test_mode``; the ADMap config leaves ``test_mode``
-  off, which draws them at random). The point range filter (``CustomPointsRangeFilter``,
-  ``lidar_point_cloud_range``) is not applied here: the model's voxelizer drops the same
-  points before it fills any voxel (``admap.modeling.lidar.voxelize``; only a point exactly on
-  the lower bound differs: the filter is strict, the voxel grid half-open), so a frame keeps
-  the whole cloud as the synthetic frames do.
+  first ``sweeps_num`` by default (the loader's ``test_mode=True``), or, with
+  ``sweep_choice="random"``, ``np.random.choice(len(sweeps), sweeps_num, replace=False)`` in the
+  order drawn, as the official configs run (they leave ``test_mode=False``); ``sweep_seed``
+  seeds sample ``k``'s draw with ``sweep_seed + k`` (``None``: numpy's global generator,
+  unseeded as in the research code). Then ``CustomPointsRangeFilter`` with
+  ``point_cloud_range`` (default the ADMap nuScenes configs' ``[-15, -30, -5, 15, 30, 3]``;
+  ``None`` keeps the whole cloud): strict on both sides (:mod:`admap.data.points_range`).
+
+Info-file spellings: MapTR's converter writes ``cam_intrinsic`` and ``map_location``, ADMap's
+``camera_intrinsics`` and ``location`` (and ``annotation``, the map vectors); either is read,
+and :attr:`NuScenesDataset.fields_read` / :meth:`NuScenesDataset.info_variant` say which.
 
 File paths in the info file usually carry the converter's data root (``./data/nuscenes/...``);
 a path is looked up as given, then under ``root`` with ever shorter leading parts removed.
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from admap.config.constants import NUSCENES_CAMERAS
-from admap.data import safe_pickle
-from admap.data.frame import FrameError, SensorFrame, decode_image
+from admap.data.frame import FrameError, SensorFrame
+from admap.data.info_files import (
+    InfoSamples,
+    array,
+    field,
+    field_variant,
+    load_infos,
+    number,
+    pose,
+    quaternion_matrix,
+    read_image,
+    resolve,
+    rigid,
+)
+from admap.data.points_range import NUSCENES_POINT_CLOUD_RANGE, check_range, points_range_filter
 
 SWEEPS_NUM = 9
 LOAD_DIM = 5
 REMOVE_CLOSE_RADIUS = 1.0
 CAMERA2EGO_MODES = ("sensor2ego", "sensor2lidar")
+SWEEP_CHOICES = ("first", "random")
+INTRINSICS_KEYS = ("cam_intrinsic", "camera_intrinsics")     # MapTR's converter, ADMap's dataset
+VARIANTS = {"intrinsics": INTRINSICS_KEYS, "location": ("map_location", "location"),
+            "annotation": ("annotation",)}
 
-
-# ----------------------------------------------------------------------------- info fields
-
-def field(info: Mapping, key: str, where: str):
-    """``info[key]``; a missing key is a :class:`FrameError` naming ``where.key``."""
-    if not isinstance(info, Mapping):
-        raise FrameError(where, f"expected a dict, got {type(info).__name__}")
-    if key not in info:
-        raise FrameError(f"{where}.{key}", "missing from the info file")
-    return info[key]
-
-
-def array(value, where: str, shape: tuple[int, ...]) -> np.ndarray:
-    """``value`` as a float64 array of ``shape`` with finite entries."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FrameError(where, f"expected numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise FrameError(where, f"expected shape {shape}, got {a.shape}")
-    if not np.isfinite(a).all():
-        raise FrameError(where, "contains NaN or inf")
-    return a
-
-
-def number(value, where: str) -> float:
-    """``value`` as a finite float (timestamps are ints in nuScenes infos, strings in av2 ones)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise FrameError(where, f"expected a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise FrameError(where, f"expected a finite number, got {value!r}")
-    return v
-
-
-def quaternion_matrix(q, where: str) -> np.ndarray:
-    """3x3 rotation of a quaternion (w, x, y, z), normalised first as pyquaternion does."""
-    w, x, y, z = array(q, where, (4,))
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if n < 1e-12:
-        raise FrameError(where, "a zero quaternion is no rotation")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def rigid(rotation: np.ndarray, translation, where: str) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = rotation
-    t[:3, 3] = array(translation, where, (3,))
-    return t
-
-
-def pose(info: Mapping, prefix: str, where: str) -> np.ndarray:
-    """4x4 transform from ``{prefix}_rotation`` (quaternion) and ``{prefix}_translation``."""
-    r = quaternion_matrix(field(info, f"{prefix}_rotation", where), f"{where}.{prefix}_rotation")
-    return rigid(r, field(info, f"{prefix}_translation", where), f"{where}.{prefix}_translation")
+__all__ = [
+    "InfoSamples",
+    "NuScenesDataset",
+    "array",
+    "camera_calibration",
+    "field",
+    "load_infos",
+    "multi_sweep_points",
+    "number",
+    "official_lidar2img",
+    "pose",
+    "quaternion_matrix",
+    "read_image",
+    "read_points_bin",
+    "remove_close",
+    "resolve",
+    "rigid",
+    "sweep_points",
+]
 
 
 def sensor2lidar(info: Mapping, where: str) -> tuple[np.ndarray, np.ndarray]:
@@ -117,31 +96,6 @@ def sensor2lidar(info: Mapping, where: str) -> tuple[np.ndarray, np.ndarray]:
     r = array(field(info, "sensor2lidar_rotation", where), f"{where}.sensor2lidar_rotation", (3, 3))
     t = array(field(info, "sensor2lidar_translation", where), f"{where}.sensor2lidar_translation", (3,))
     return r, t
-
-
-# ----------------------------------------------------------------------------- files
-
-def resolve(root: Path, path, where: str) -> Path:
-    """The file ``path`` names: as given, else under ``root`` minus ever more leading parts."""
-    if not isinstance(path, (str, Path)) or not str(path):
-        raise FrameError(where, f"expected a file path, got {path!r}")
-    p = Path(path)
-    if p.is_file():
-        return p
-    parts = [q for q in p.parts if q not in ("/", ".", "")]
-    for i in range(len(parts)):
-        candidate = root.joinpath(*parts[i:])
-        if candidate.is_file():
-            return candidate
-    raise FrameError(where, f"file {path} not found (as given, nor under {root})")
-
-
-def read_image(path: Path, where: str) -> np.ndarray:
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FrameError(where, f"cannot read {path} ({exc.strerror or exc})") from None
-    return decode_image(data, f"{where} ({path})")
 
 
 def read_points_bin(path: Path, where: str, dims: int = LOAD_DIM) -> np.ndarray:
@@ -153,20 +107,6 @@ def read_points_bin(path: Path, where: str, dims: int = LOAD_DIM) -> np.ndarray:
     if raw.size % dims:
         raise FrameError(where, f"{path}: expected float32 x {dims} per point, got {raw.size * 4} bytes")
     return raw.reshape(-1, dims).astype(np.float32)
-
-
-def load_infos(path, key: str = "infos") -> list[dict]:
-    """The sample dicts of an info pickle (``obj[key]``, or the object itself when it is a list)."""
-    obj = safe_pickle.load(path)
-    infos = obj.get(key) if isinstance(obj, Mapping) else obj
-    if not isinstance(infos, list):
-        found = sorted(obj) if isinstance(obj, Mapping) else type(obj).__name__
-        raise FrameError(str(path), f'expected {{"{key}": [sample dicts]}} (the official converter output), '
-                                    f"got {found}")
-    for i, info in enumerate(infos):
-        if not isinstance(info, Mapping):
-            raise FrameError(f"{path}: {key}[{i}]", f"expected a dict, got {type(info).__name__}")
-    return infos
 
 
 # ----------------------------------------------------------------------------- points
@@ -189,8 +129,11 @@ def sweep_points(points: np.ndarray, rotation: np.ndarray, translation: np.ndarr
     return p
 
 
-def multi_sweep_points(info: Mapping, root: Path, where: str, sweeps_num: int = SWEEPS_NUM) -> np.ndarray:
-    """The key frame plus up to ``sweeps_num`` sweeps (module docstring), N x 5 float32."""
+def multi_sweep_points(info: Mapping, root: Path, where: str, sweeps_num: int = SWEEPS_NUM,
+                       rng=None) -> np.ndarray:
+    """The key frame plus up to ``sweeps_num`` sweeps (module docstring), N x 5 float32. With
+    more sweeps than ``sweeps_num``: the first ones, or ``rng.choice(...)``'s when ``rng`` (a
+    ``np.random.RandomState`` or ``np.random`` itself) is given."""
     key = read_points_bin(resolve(root, field(info, "lidar_path", where), f"{where}.lidar_path"),
                           f"{where}.lidar_path")
     key[:, 4] = 0.0
@@ -201,7 +144,13 @@ def multi_sweep_points(info: Mapping, root: Path, where: str, sweeps_num: int = 
     clouds = [key]
     if not sweeps:
         clouds += [remove_close(key)] * sweeps_num
-    for i in range(min(len(sweeps), sweeps_num)):
+    if len(sweeps) <= sweeps_num:
+        choices = range(len(sweeps))
+    elif rng is None:
+        choices = range(sweeps_num)
+    else:
+        choices = [int(i) for i in rng.choice(len(sweeps), sweeps_num, replace=False)]
+    for i in choices:
         at = f"{where}.sweeps[{i}]"
         sweep = sweeps[i]
         pts = read_points_bin(resolve(root, field(sweep, "data_path", at), f"{at}.data_path"), f"{at}.data_path")
@@ -213,6 +162,12 @@ def multi_sweep_points(info: Mapping, root: Path, where: str, sweeps_num: int = 
 
 # ----------------------------------------------------------------------------- frames
 
+def camera_intrinsics(cam: Mapping, at: str) -> tuple[np.ndarray, str]:
+    """(K 3x3, the key it was read from): ``cam_intrinsic`` (MapTR) or ``camera_intrinsics`` (ADMap)."""
+    value, key = field_variant(cam, INTRINSICS_KEYS, at)
+    return array(value, f"{at}.{key}", (3, 3)), key
+
+
 def camera_calibration(info: Mapping, name: str, lidar2ego: np.ndarray, where: str,
                        mode: str = "sensor2ego") -> tuple[np.ndarray, np.ndarray]:
     """(intrinsics 3x3, camera2ego 4x4) of camera ``name`` (module docstring: calibration)."""
@@ -222,7 +177,7 @@ def camera_calibration(info: Mapping, name: str, lidar2ego: np.ndarray, where: s
         have = sorted(cams) if isinstance(cams, Mapping) else type(cams).__name__
         raise FrameError(at, f"camera missing from the info file (it has {have})")
     cam = cams[name]
-    k = array(field(cam, "cam_intrinsic", at), f"{at}.cam_intrinsic", (3, 3))
+    k, _ = camera_intrinsics(cam, at)
     if mode == "sensor2ego":
         c2e = pose(cam, "sensor2ego", at)
     elif mode == "sensor2lidar":
@@ -243,60 +198,27 @@ def official_lidar2img(cam: Mapping) -> np.ndarray:
     rt[:3, :3] = lidar2cam_r.T
     rt[3, :3] = -lidar2cam_t
     viewpad = np.eye(4)
-    k = np.asarray(cam["cam_intrinsic"], dtype=np.float64)
+    k, _ = camera_intrinsics(cam, "cam")
     viewpad[:k.shape[0], :k.shape[1]] = k
     return viewpad @ rt.T
 
 
-class InfoSamples:
-    """Samples of an info file by position or token (``infos``, ``_index``, ``_key``,
-    ``info_path`` set by the dataset readers)."""
-
-    infos: list
-    _index: dict[str, int]
-    _key: str
-    info_path: Path
-
-    def _set_infos(self, infos: list, key: str, load_interval: int) -> None:
-        """Check each sample has a token and a timestamp, keep every ``load_interval``-th in
-        time order (as the official datasets do) and index them by token."""
-        for i, info in enumerate(infos):
-            field(info, "token", f"{self.info_path}: {key}[{i}]")
-            field(info, "timestamp", f"{self.info_path}: {key}[{i}]")
-        self.infos = sorted(infos, key=lambda e: e["timestamp"])[::max(1, int(load_interval))]
-        self._index = {str(info["token"]): i for i, info in enumerate(self.infos)}
-        self._key = key
-
-    def __len__(self) -> int:
-        return len(self.infos)
-
-    @property
-    def tokens(self) -> list[str]:
-        return list(self._index)
-
-    def index(self, key: int | str) -> int:
-        """The position of sample ``key`` (an index or a sample token)."""
-        if isinstance(key, str):
-            if key not in self._index:
-                raise FrameError("sample", f"token {key!r} is not in {self.info_path}")
-            return self._index[key]
-        if not -len(self) <= int(key) < len(self):
-            raise FrameError("index", f"{key} is outside 0..{len(self) - 1} ({self.info_path})")
-        return int(key) % len(self)
-
-    def sample(self, key: int | str) -> tuple[dict, str]:
-        """Sample ``key``'s info and where it sits in the info file (for error messages)."""
-        i = self.index(key)
-        return self.infos[i], f"{self._key}[{i}]"
-
-
 class NuScenesDataset(InfoSamples):
-    """The samples of one info pickle under the nuScenes data root ``root``."""
+    """The samples of one info pickle under the nuScenes data root ``root`` (module docstring)."""
+
+    variants = VARIANTS
 
     def __init__(self, root, info_path, camera_names: Sequence[str] = NUSCENES_CAMERAS,
-                 sweeps_num: int = SWEEPS_NUM, load_interval: int = 1, camera2ego: str = "sensor2ego"):
+                 sweeps_num: int = SWEEPS_NUM, load_interval: int = 1, camera2ego: str = "sensor2ego",
+                 point_cloud_range: Sequence[float] | None = NUSCENES_POINT_CLOUD_RANGE,
+                 sweep_choice: str = "first", sweep_seed: int | None = 0):
         if camera2ego not in CAMERA2EGO_MODES:
             raise FrameError("camera2ego", f"expected one of {list(CAMERA2EGO_MODES)}, got {camera2ego!r}")
+        if sweep_choice not in SWEEP_CHOICES:
+            raise FrameError("sweep_choice", f"expected one of {list(SWEEP_CHOICES)}, got {sweep_choice!r}")
+        if sweep_seed is not None and (isinstance(sweep_seed, bool) or not isinstance(sweep_seed, int)
+                                       or sweep_seed < 0):
+            raise FrameError("sweep_seed", f"expected a non-negative integer or None, got {sweep_seed!r}")
         self.root = Path(root)
         if not self.root.is_dir():
             raise FrameError("root", f"{self.root} is not a directory (the nuScenes data root)")
@@ -306,21 +228,37 @@ class NuScenesDataset(InfoSamples):
         self.camera_names = tuple(camera_names)
         self.sweeps_num = int(sweeps_num)
         self.camera2ego = camera2ego
+        self.point_cloud_range = None if point_cloud_range is None else check_range(point_cloud_range)
+        self.sweep_choice = sweep_choice
+        self.sweep_seed = sweep_seed
+
+    def sweep_rng(self, position: int):
+        """The generator of sample ``position``'s sweep draw (``None``: the first sweeps)."""
+        if self.sweep_choice == "first":
+            return None
+        return np.random if self.sweep_seed is None else np.random.RandomState(self.sweep_seed + position)
+
+    def points(self, key: int | str, range_filter: bool = True) -> np.ndarray:
+        """Sample ``key``'s multi-sweep cloud, N x 5 float32, range-filtered unless ``range_filter=False``."""
+        info, where = self.sample(key)
+        pts = multi_sweep_points(info, self.root, where, self.sweeps_num, self.sweep_rng(self.index(key)))
+        return points_range_filter(pts, self.point_cloud_range) if range_filter else pts
 
     def frame(self, key: int | str, with_points: bool = True) -> SensorFrame:
         """Sample ``key`` as a validated :class:`SensorFrame` (``frame_id`` = token, no GT);
         ``with_points=False`` skips the lidar files (camera-only models)."""
         info, where = self.sample(key)
         lidar2ego = pose(info, "lidar2ego", where)
+        cams = field(info, "cams", where)
         images, intr, c2e = {}, {}, {}
         for name in self.camera_names:
             k, m = camera_calibration(info, name, lidar2ego, where, self.camera2ego)
-            path = resolve(self.root, field(info["cams"][name], "data_path", f"{where}.cams.{name}"),
+            self.variant_field(cams[name], "intrinsics", f"{where}.cams.{name}")
+            path = resolve(self.root, field(cams[name], "data_path", f"{where}.cams.{name}"),
                            f"{where}.cams.{name}.data_path")
             images[name] = read_image(path, f"{where}.cams.{name}.data_path")
             intr[name], c2e[name] = k, m
-        points = multi_sweep_points(info, self.root, where, self.sweeps_num) if with_points \
-            else np.zeros((0, LOAD_DIM), np.float32)
+        points = self.points(key) if with_points else np.zeros((0, LOAD_DIM), np.float32)
         frame = SensorFrame(images=images, intrinsics=intr, camera2ego=c2e, lidar2ego=lidar2ego,
                             points=points, frame_id=str(info["token"]))
         return frame.validate(required_cameras=self.camera_names)

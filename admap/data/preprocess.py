@@ -5,7 +5,8 @@ Official order: load as float32, normalise with ImageNet mean/std (RGB), resize 
 calls), then pad bottom/right with zeros (in normalised units) to a multiple of 32.
 ``img_aug_matrix`` is ``diag(scale, scale, 1, 1)``: the resize, no crop (padding does not move
 pixels). Here the float32 image is resized *before* it is normalised: bilinear weights sum to
-one, so both orders agree to float rounding (< 1e-6) and this one is ~4x cheaper.
+one, so both orders agree to float rounding (< 1e-6), and resizing first normalises the
+smaller image.
 All functions are pure and only need numpy and OpenCV.
 """
 from __future__ import annotations
@@ -62,7 +63,7 @@ def pad_image(img: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     if h > size_hw[0] or w > size_hw[1]:
         raise FrameError("image_size", f"resized image {h}x{w} does not fit the padded size "
                                        f"{size_hw[0]}x{size_hw[1]}")
-    out = np.zeros((size_hw[0], size_hw[1]) + img.shape[2:], dtype=img.dtype)
+    out = np.zeros((size_hw[0], size_hw[1], *img.shape[2:]), dtype=img.dtype)
     out[:h, :w] = img
     return out
 

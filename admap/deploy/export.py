@@ -2,20 +2,24 @@
 
 The directory holds one standard-op ONNX graph from sensor inputs to decoded map elements
 (``1/model.onnx``, voxelization and sparse encoder included, dynamic point count; its
-weights in ``1/model.onnx.data``, so that ONNX Runtime holds them once), a
-TorchScript module (``model.ts``, runs with only torch installed), ``manifest.json``
+weights in ``1/model.onnx.data``, so that ONNX Runtime holds them once) with the LSS cell
+plan of the frame's calibration as further inputs, the geometry graph that plan is made from
+(``1/geometry.onnx``, calibration only: the runtimes run it once per calibration,
+:mod:`admap.deploy.geometry`), a TorchScript module (``model.ts``, runs with only torch installed), ``manifest.json``
 (inputs, preprocessing, parity figures, hashes, what was stripped) and a Triton
 ``config.pbtxt`` (the directory is a Triton model-repository entry for its onnxruntime
 backend). :func:`export_model` fails with :class:`ExportError` when PyTorch, TorchScript
 and ONNX Runtime disagree beyond :data:`PARITY_TOL` on ``cls_logits`` / ``pts_norm`` or on
-any label; the check runs the runtime backends that the service runs.
+any label; the check runs the runtime backends that the service runs. The manifest fields
+that give inputs and outputs their meaning are written into the graph and ``model.ts`` too
+(:mod:`admap.deploy.model_dir`), and the directory is built beside its target and swapped in
+only when complete (:mod:`admap.deploy.staging`).
 ``export/to_onnx.py`` is the command line over this module.
 """
 from __future__ import annotations
 
 import copy
 import importlib.util
-import json
 import platform
 import time
 import warnings
@@ -29,19 +33,42 @@ from admap.config.constants import MIN_DEPLOY_POINTS
 from admap.config.official import UnsupportedConfigError
 from admap.config.presets import PRESETS, ADMapConfig
 from admap.config.resolve import ConfigError, resolve_config
-from admap.deploy.frame_inputs import frame_inputs, resample_points
+from admap.deploy.geometry import GEOMETRY_FILE, GeometryPlanner, ort_cell_index
 from admap.deploy.memory import peak_rss_mb
+from admap.deploy.model_dir import (
+    BINDING_KEY,
+    ONNX_DATA_FILE,
+    ONNX_FILE,
+    TS_BINDING_FILE,
+    TS_FILE,
+    ModelDir,
+    ModelDirError,
+    binding,
+    sha256_file,
+    write_manifest,
+)
 from admap.deploy.onnx_export import export_onnx_graph
-from admap.deploy.runtime import (MANIFEST, ONNX_DATA_FILE, ONNX_FILE, TS_FILE, EagerBackend, OpenVinoBackend,
-                                  OrtBackend, TorchScriptBackend, cpu_flags, sha256_file)
-from admap.deploy.sample_inputs import sample_inputs
-from admap.deploy.specs import input_specs, output_specs
-from admap.deploy.strip import (DeployModule, count_flops, official_backend, one2many_drop_effect,
-                                 removed_params, strip_for_deploy)
+from admap.deploy.parity_frames import parity_frames
+from admap.deploy.runtime import OpenVinoBackend, OrtBackend, cpu_flags
+from admap.deploy.staging import StagingError, check_target, clean_stale, commit, discard, stage
+from admap.deploy.strip import (
+    DeployModule,
+    GeometryModule,
+    count_flops,
+    one2many_drop_effect,
+    removed_params,
+    strip_for_deploy,
+)
+from admap.deploy.torch_runtime import EagerBackend, OfficialBackend, TorchScriptBackend
 from admap.deploy.triton import CONFIG_FILE as TRITON_CONFIG
 from admap.deploy.triton import triton_config
 from admap.modeling.checkpoint import CheckpointError, load_model
 from admap.modeling.model import build_model
+from admap.structures.cell_plan import GEOMETRY_INPUTS, geometry_specs, plan_from_layout, plan_layout, plan_specs
+from admap.structures.specs import input_specs, output_specs
+
+__all__ = ["PARITY_TOL", "PRECISIONS", "ExportError", "check_parity", "check_precision", "export_model",
+           "parity_frames", "worst_parity_error"]
 
 PARITY_TOL = 1e-4
 STANDARD_DOMAINS = ("", "ai.onnx")
@@ -104,50 +131,59 @@ def load_for_export(checkpoint: str | Path | None, config=None, init: str | None
     return model.eval(), report, {"checkpoint": path.name, "sha256": sha256_file(path)}
 
 
-def parity_frames(cfg: ADMapConfig, counts: list[int], seed: int = 0) -> list[dict[str, np.ndarray]]:
-    """Realistic deploy inputs: synthetic scenes through :func:`frame_inputs` (clouds resampled
-    to ``counts``, 0 = the whole cloud), or the seeded sample rig where the synthetic scenes do
-    not have the config's cameras."""
-    from admap.data.synthetic import SYNTHETIC_CAMERAS, generate_frame
-
-    frames = []
-    for i, n in enumerate(counts):
-        if set(cfg.camera_names) <= set(SYNTHETIC_CAMERAS):
-            arrays = frame_inputs(generate_frame(seed + i), cfg).arrays
-            if cfg.fusion and n:
-                arrays = resample_points(arrays, n, seed + i)
-        else:
-            arrays = {k: v.numpy() for k, v in sample_inputs(cfg, num_points=n or 30_000, seed=seed + i).items()}
-        frames.append(arrays)
-    return frames
-
-
 def _args(wrapper: DeployModule, inputs: dict[str, np.ndarray]) -> tuple:
     return tuple(torch.from_numpy(np.ascontiguousarray(inputs[k])) for k in wrapper.input_names)
 
 
-def export_onnx(wrapper: DeployModule, example: dict, path: Path, opset: int) -> None:
+def _dynamic_shapes(wrapper: DeployModule) -> tuple:
+    """The graph's dynamic axes, positional: the point count and the plan's sizes (every
+    string dimension of :func:`plan_specs`, bounded by what a plan can hold)."""
+    dims: dict[str, torch.export.Dim] = {}
+
+    def dim(name: str, lo: int, hi: int) -> torch.export.Dim:
+        return dims.setdefault(name, torch.export.Dim(name, min=lo, max=hi))
+
+    specs = {s.name: s for s in plan_specs(wrapper.model.cfg)}
+    out = []
+    for name in wrapper.input_names:
+        if name == "points":
+            out.append({0: dim("num_points", MIN_DEPLOY_POINTS, 4_000_000)})
+        elif name in specs:
+            out.append({a: dim(d, 2, 1 << 28) for a, d in enumerate(specs[name].shape) if isinstance(d, str)} or None)
+        else:
+            out.append(None)
+    return (tuple(out),)  # one entry: DeployModule.forward's *args
+
+
+def export_onnx(wrapper: DeployModule, example: dict, path: Path, opset: int, metadata: dict[str, str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    dynamic = {k: None for k in wrapper.input_names}
-    if "points" in dynamic:
-        dynamic["points"] = {0: torch.export.Dim("num_points", min=MIN_DEPLOY_POINTS, max=4_000_000)}
     export_onnx_graph(wrapper, _args(wrapper, example), path, opset=opset, input_names=wrapper.input_names,
-                      output_names=wrapper.output_names, dynamic_shapes=dynamic, external_data=True)
+                      output_names=wrapper.output_names, dynamic_shapes=_dynamic_shapes(wrapper), external_data=True,
+                      metadata=metadata)
 
 
-def export_torchscript(wrapper: DeployModule, example: dict, path: Path) -> None:
+def export_geometry(wrapper: DeployModule, example: dict, path: Path, opset: int, metadata: dict[str, str]) -> None:
+    """The geometry graph: calibration inputs -> ``lss_cell_index``."""
+    module = GeometryModule(wrapper).eval()
+    export_onnx_graph(module, tuple(torch.from_numpy(example[k]) for k in GEOMETRY_INPUTS), path, opset=opset,
+                      input_names=module.input_names, output_names=module.output_names, metadata=metadata)
+
+
+def plan_example(wrapper: DeployModule, frame: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``frame`` with its plan inputs, made by the eager geometry of ``wrapper``."""
+    with torch.no_grad():
+        index = wrapper.cell_index(*(torch.from_numpy(frame[k]) for k in GEOMETRY_INPUTS)).numpy()
+    return {**frame, **plan_from_layout(index, plan_layout(wrapper.model.cfg))}
+
+
+def export_torchscript(wrapper: DeployModule, example: dict, path: Path, extra_files: dict[str, str]) -> None:
+    """``model.ts``: the sensor inputs alone (its LSS computes the geometry and plan inside,
+    so that it runs with only torch)."""
+    module = DeployModule(wrapper.model).eval()
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
-        traced = torch.jit.trace(wrapper, _args(wrapper, example), check_trace=False, strict=False)
-    traced.save(str(path))
-
-
-def graph_id(files: dict) -> str:
-    """12 hex digits naming the graph and its weights (both files' hashes)."""
-    import hashlib
-
-    both = files[ONNX_FILE]["sha256"] + files[ONNX_DATA_FILE]["sha256"]
-    return hashlib.sha256(both.encode()).hexdigest()[:12]
+        traced = torch.jit.trace(module, _args(module, example), check_trace=False, strict=False)
+    traced.save(str(path), _extra_files=extra_files)
 
 
 def onnx_op_types(path: Path) -> tuple[list[str], list[str]]:
@@ -232,6 +268,30 @@ def preprocessing_recipe(cfg: ADMapConfig) -> dict:
     }
 
 
+def bound_fields(cfg: ADMapConfig, precision: str = "fp32") -> dict:
+    """The manifest fields that give inputs and outputs their meaning
+    (:data:`admap.deploy.model_dir.BOUND_FIELDS`), written into the graph and ``model.ts``."""
+    geo_in, geo_out = geometry_specs(cfg)
+    geometry = {"file": GEOMETRY_FILE, "inputs": [s.to_dict() for s in geo_in],
+                "outputs": [s.to_dict() for s in geo_out], "plan": plan_layout(cfg),
+                "plan_inputs": [s.to_dict() for s in plan_specs(cfg)]}
+    return {"format": "admap-model", "precision": precision, "config_name": cfg.name, "config": cfg.to_dict(),
+            "modality": cfg.modality, "class_names": list(cfg.class_names), "camera_names": list(cfg.camera_names),
+            "inputs": [s.to_dict() for s in input_specs(cfg)], "outputs": [s.to_dict() for s in output_specs(cfg)],
+            "preprocessing": preprocessing_recipe(cfg),
+            "point_cloud_range": list(cfg.lidar_range) if cfg.fusion else None, "map_range": list(cfg.pc_range),
+            "geometry": geometry}
+
+
+def _targets(out: str | Path, precision: str) -> tuple[Path, Path | None]:
+    try:
+        target = check_target(out)
+        int8 = check_target(target.with_name(target.name + "_int8")) if precision == "int8" else None
+    except StagingError as exc:
+        raise ExportError(str(exc)) from None
+    return target, int8
+
+
 def export_model(checkpoint: str | Path | None = None, config=None, out: str | Path = "model",
                  opset: int = 18, init: str | None = None, seed: int = 0,
                  trace_points: int = 13_000, parity_points: tuple[int, ...] = (60_000, 0),
@@ -240,84 +300,134 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
     """Export, prove parity and write the model directory; returns the manifest. With
     ``precision="int8"`` the quantized directory is written beside it (calibrated on
     ``calibration_frames`` synthetic frames or the frames under ``calibration``) and the
-    fp32 manifest names it under ``variants``."""
-    t0 = time.perf_counter()
+    fp32 manifest names it under ``variants``.
+
+    Everything is built in directories beside the targets (:mod:`admap.deploy.staging`) and
+    swapped in only once every check (parity gate, official inference, int8 drift gate, the
+    directory's own verification) has passed: a failed or killed export leaves the old
+    directories as they were."""
     check_precision(precision)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     if opset < 18:
         raise ExportError("opset must be >= 18 (scatter reductions and the dynamo exporter need it)")
     if trace_points in parity_points:
         raise ExportError("parity point counts must differ from the tracing point count")
+    target, int8_target = _targets(out, precision)
+    for t in (target, int8_target):
+        if t is not None:
+            clean_stale(t)
+    staged = staged_int8 = None
+    try:
+        staged = stage(target)
+        manifest = build_model_dir(staged, target.name, checkpoint, config, opset, init, seed, trace_points,
+                                   parity_points)
+        if precision == "int8":
+            from admap.deploy.quantize import QuantizeError, quantize_into, worst_drift
+
+            staged_int8 = stage(int8_target)
+            try:
+                q = quantize_into(ModelDir.open(staged, building=True), staged_int8, int8_target.name,
+                                  calibration=calibration, calibration_frames_count=calibration_frames, log=_log)
+            except QuantizeError as exc:
+                raise ExportError(f"int8: {exc}") from None
+            manifest["variants"] = {"int8": {"dir": f"../{int8_target.name}", "model_id": q["model_id"],
+                                             "drift": worst_drift(q)}}
+            manifest = write_manifest(staged, manifest, list(manifest["files"]), manifest["model_id"].rsplit("-", 1)[0])
+        for d in (staged, staged_int8):
+            if d is not None:
+                try:
+                    ModelDir.open(d, building=True)
+                except ModelDirError as exc:
+                    raise ExportError(f"the exported directory fails its own check: {exc}") from None
+        if staged_int8 is not None:
+            commit(staged_int8, int8_target)
+            staged_int8 = None
+        commit(staged, target)
+        staged = None
+    finally:
+        for d in (staged, staged_int8):
+            if d is not None:
+                discard(d)
+    _log(f"done in {manifest['export']['timings']['total_s']} s, peak RSS {manifest['export']['peak_rss_mb']} MB "
+         f"-> {target}" + (f" and {int8_target}" if int8_target is not None else ""))
+    return manifest
+
+
+def build_model_dir(out: Path, name: str, checkpoint=None, config=None, opset: int = 18, init: str | None = None,
+                    seed: int = 0, trace_points: int = 13_000, parity_points: tuple[int, ...] = (60_000, 0)) -> dict:
+    """Write the fp32 model directory into ``out`` (a build directory that becomes the model
+    directory ``name``); returns its manifest. Raises :class:`ExportError` on any failed check."""
+    t0 = time.perf_counter()
     _log("loading model")
     model, report, weights = load_for_export(checkpoint, config, init, seed)
     cfg = model.cfg
     stripped, removed = strip_for_deploy(model, report)
-    wrapper = DeployModule(stripped).eval()
+    wrapper = DeployModule(stripped, planned=True).eval()
+    bound = bound_fields(cfg)
+    bound_json = binding(bound)
     timings = {}
     example = parity_frames(cfg, [trace_points], seed=seed + 100)[0]
     with torch.no_grad():
         flops = count_flops(stripped, {k: torch.from_numpy(v) for k, v in example.items()})
+    example = plan_example(wrapper, example)
     _log(f"ONNX export (dynamo, opset {opset})")
     t = time.perf_counter()
-    export_onnx(wrapper, example, out / ONNX_FILE, opset)
+    export_onnx(wrapper, example, out / ONNX_FILE, opset, {BINDING_KEY: bound_json})
+    export_geometry(wrapper, example, out / GEOMETRY_FILE, opset, {BINDING_KEY: bound_json})
     timings["onnx_export_s"] = round(time.perf_counter() - t, 2)
     _log("TorchScript trace")
     t = time.perf_counter()
-    export_torchscript(wrapper, example, out / TS_FILE)
+    export_torchscript(wrapper, example, out / TS_FILE, {TS_BINDING_FILE: bound_json})
     timings["torchscript_s"] = round(time.perf_counter() - t, 2)
     ops, domains = onnx_op_types(out / ONNX_FILE)
-    if domains:
-        raise ExportError(f"graph uses non-standard op domains {domains}")
+    geometry_ops, geometry_domains = onnx_op_types(out / GEOMETRY_FILE)
+    if domains or geometry_domains:
+        raise ExportError(f"graph uses non-standard op domains {sorted(set(domains) | set(geometry_domains))}")
     _log(f"parity gate on frames with {list(parity_points) if cfg.fusion else [None]} points (0 = whole cloud)")
     t = time.perf_counter()
     frames = parity_frames(cfg, list(parity_points) if cfg.fusion else [trace_points], seed=seed + 200)
     if cfg.fusion and any(int(f["points"].shape[0]) == trace_points for f in frames):
         raise ExportError("a parity frame has the tracing point count; choose other --parity-points")
     reference = Recorded(EagerBackend(copy.deepcopy(stripped)))
-    backends = {"torchscript": Recorded(TorchScriptBackend(out / TS_FILE, None, wrapper.input_names,
+    layout = bound["geometry"]["plan"]
+
+    def planner() -> GeometryPlanner:
+        return GeometryPlanner(ort_cell_index(out / GEOMETRY_FILE), layout)
+
+    backends = {"torchscript": Recorded(TorchScriptBackend(out / TS_FILE, None, wrapper.sensor_names,
                                                            wrapper.output_names)),
-                "onnxruntime": Recorded(OrtBackend(out / ONNX_FILE))}
+                "onnxruntime": Recorded(OrtBackend(out / ONNX_FILE, geometry=planner()))}
     if openvino_available():
-        backends["openvino"] = Recorded(OpenVinoBackend(out / ONNX_FILE))
+        backends["openvino"] = Recorded(OpenVinoBackend(out / ONNX_FILE, geometry=planner()))
     figures = check_parity(reference, backends, frames)
     timings["parity_s"] = round(time.perf_counter() - t, 2)
     _log("stripped model and exported graph against the official inference of the full model")
     t = time.perf_counter()
     try:
         # the first (smaller) parity frame: the full training structure runs every stack
-        official = check_parity(official_backend(model), {"torch_stripped": reference, **backends}, frames[:1])
+        official = check_parity(OfficialBackend(model), {"torch_stripped": reference, **backends}, frames[:1])
     except ExportError as exc:
         raise ExportError(f"stripping changed the official inference: {exc}") from None
     drop_effect = one2many_drop_effect(model, frames)
     timings["official_parity_s"] = round(time.perf_counter() - t, 2)
-    (out / TRITON_CONFIG).write_text(triton_config(cfg, out.resolve().name))
+    del reference, backends
+    (out / TRITON_CONFIG).write_text(triton_config(cfg, name))
     import onnx
     import onnxruntime
 
-    files = {f: {"sha256": sha256_file(out / f), "bytes": (out / f).stat().st_size}
-             for f in (ONNX_FILE, ONNX_DATA_FILE, TS_FILE, TRITON_CONFIG)}
     n_params = sum(p.numel() for p in stripped.parameters())
     n_full = sum(p.numel() for p in model.parameters())
     timings["total_s"] = round(time.perf_counter() - t0, 2)
-    model_name = f"admap_{cfg.name}".replace("-", "_")
     manifest = {
-        "format": "admap-model", "format_version": 1, "model_id": f"{model_name}-{graph_id(files)}",
-        "config_name": cfg.name, "config": cfg.to_dict(), "modality": cfg.modality,
-        "class_names": list(cfg.class_names), "camera_names": list(cfg.camera_names),
-        "inputs": [s.to_dict() for s in input_specs(cfg)], "outputs": [s.to_dict() for s in output_specs(cfg)],
-        "preprocessing": preprocessing_recipe(cfg),
-        "point_cloud_range": list(cfg.lidar_range) if cfg.fusion else None, "map_range": list(cfg.pc_range),
+        "format": "admap-model", "format_version": 2, "model_id": None, **bound,
         "weights": weights,
         "onnx": {"file": ONNX_FILE, "external_data": ONNX_DATA_FILE, "opset": opset,
                  "exporter": "torch.onnx.export(dynamo=True), admap.deploy.onnx_export.optimize_graph",
-                 "op_types": ops, "custom_op_libraries": []},
-        "torchscript": {"file": TS_FILE, "method": "torch.jit.trace"},
-        "triton": {"file": TRITON_CONFIG, "backend": "onnxruntime", "max_batch_size": 0,
-                   "model_name": out.resolve().name},
-        "files": files,
-        "parity": {"tolerance": PARITY_TOL, "reference": "eager PyTorch (admap.deploy.runtime.EagerBackend)",
-                   "trace_points": trace_points if cfg.fusion else None, "frames": figures},
+                 "op_types": ops, "custom_op_libraries": [], "metadata_props": [BINDING_KEY],
+                 "geometry_op_types": geometry_ops},
+        "torchscript": {"file": TS_FILE, "method": "torch.jit.trace", "extra_files": [TS_BINDING_FILE]},
+        "triton": {"file": TRITON_CONFIG, "backend": "onnxruntime", "max_batch_size": 0, "model_name": name},
+        "parity": {"tolerance": PARITY_TOL, "reference": "eager PyTorch (admap.deploy.torch_runtime.EagerBackend)",
+                   "gated": True, "trace_points": trace_points if cfg.fusion else None, "frames": figures},
         "stripped": {"params_deploy": n_params, "params_training_structure": n_full,
                      "removed": [r for r in removed if not r.get("kept")],
                      "kept": [r for r in removed if r.get("kept")],
@@ -342,22 +452,8 @@ def export_model(checkpoint: str | Path | None = None, config=None, out: str | P
         import openvino
 
         manifest["versions"]["openvino"] = openvino.__version__
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
-    _log(f"done in {timings['total_s']} s, peak RSS {manifest['export']['peak_rss_mb']} MB -> {out}")
-    if precision == "int8":
-        from admap.deploy.quantize import QuantizeError, quantize_model_dir, worst_drift
-
-        del reference, backends, figures, official
-        try:
-            q = quantize_model_dir(out, calibration=calibration, calibration_frames_count=calibration_frames,
-                                   log=_log)
-        except QuantizeError as exc:
-            raise ExportError(f"int8: {exc}") from None
-        qdir = out.with_name(out.name + "_int8")
-        manifest["variants"] = {"int8": {"dir": f"../{qdir.name}", "model_id": q["model_id"],
-                                         "drift": worst_drift(q)}}
-        (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
-    return manifest
+    return write_manifest(out, manifest, [ONNX_FILE, ONNX_DATA_FILE, GEOMETRY_FILE, TS_FILE, TRITON_CONFIG],
+                          f"admap_{cfg.name}".replace("-", "_"))
 
 
 def worst_parity_error(manifest: dict) -> float:

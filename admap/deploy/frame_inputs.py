@@ -10,21 +10,28 @@ box the source size would fill; the result is padded bottom/right with zeros to 
 size and ``img_aug_matrix`` is ``diag(s, s, 1, 1)``, so the geometry stays exact with the
 intrinsics of the raw image.
 
+Canvas rule: for a config whose official loader pads raw images to the source canvas
+(``image_pad_rgb``, the AV2 rings: RGB (0, 0, 128) to 2048 x 2048), images that fit the canvas
+are padded bottom/right with that colour first, as that loader does, so a frame of unpadded
+rings is seen as the research code saw it; an image larger than the canvas takes the size rule.
+
 Points: the first ``lidar_in_channels`` channels as float32. The exported graph takes at
 least :data:`MIN_DEPLOY_POINTS` points; a shorter cloud is filled with points outside the
 voxelizer range, which the model drops, so a cloud of 0 or 1 points is answered as it is.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from admap.config.constants import MIN_DEPLOY_POINTS
 from admap.config.presets import ADMapConfig
+from admap.data.av2 import pad_images
 from admap.data.frame import FrameError, SensorFrame
 from admap.data.preprocess import preprocess
-from admap.deploy.specs import validate_arrays
+from admap.structures.specs import validate_arrays
 
 CAMERA_KEYS = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix")
 
@@ -55,15 +62,29 @@ def placeholder_points(cfg: ADMapConfig, n: int) -> np.ndarray:
     return p
 
 
+def canvas_frame(frame: SensorFrame, cfg: ADMapConfig, cams: tuple[str, ...]) -> SensorFrame:
+    """``frame`` with its images on the official loader's canvas (module docstring: canvas rule)."""
+    if cfg.image_pad_rgb is None:
+        return frame
+    h0, w0 = cfg.source_image_size
+    shapes = {c: frame.images[c].shape[:2] for c in cams}
+    fits = {c: frame.images[c] for c, (h, w) in shapes.items() if (h, w) != (h0, w0) and h <= h0 and w <= w0}
+    if not fits:
+        return frame
+    return dataclasses.replace(frame, images={**frame.images, **pad_images(fits, value=cfg.image_pad_rgb,
+                                                                                size=(h0, w0))})
+
+
 def frame_inputs(frame: SensorFrame, cfg: ADMapConfig, validate: bool = True) -> FrameInputs:
     """The deploy inputs of ``frame`` for a model of config ``cfg``.
 
     Raises :class:`admap.data.FrameError` for a malformed frame and, with ``validate``,
-    :class:`admap.deploy.specs.InputError` when the inputs break :func:`input_specs`
+    :class:`admap.structures.specs.InputError` when the inputs break :func:`input_specs`
     (e.g. a non-rigid camera2ego).
     """
     cams = tuple(cfg.camera_names)
     frame.validate(required_cameras=cams)
+    frame = canvas_frame(frame, cfg, cams)
     groups: dict[tuple[int, int], list[str]] = {}
     for cam in cams:
         groups.setdefault(tuple(frame.images[cam].shape[:2]), []).append(cam)

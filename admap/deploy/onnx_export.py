@@ -55,10 +55,12 @@ def optimize_graph(model) -> None:
 
 def export_onnx_graph(module: torch.nn.Module, args: tuple, path: str | Path, *, opset: int = 18,
                       input_names=None, output_names=None, dynamic_shapes=None,
-                      optimize: bool = True, external_data: bool = False):
+                      optimize: bool = True, external_data: bool = False,
+                      metadata: dict[str, str] | None = None):
     """Dynamo export of ``module(*args)`` to ``path``; returns the ``ONNXProgram``. With
     ``external_data`` the weights go to ``<path>.data`` beside it: ONNX Runtime then reads them
-    straight into its initializers instead of holding a second copy inside the parsed graph."""
+    straight into its initializers instead of holding a second copy inside the parsed graph.
+    ``metadata``: entries of the model's ``metadata_props``."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(module, args, None, dynamo=True, opset_version=opset,
@@ -66,5 +68,6 @@ def export_onnx_graph(module: torch.nn.Module, args: tuple, path: str | Path, *,
                                     dynamic_shapes=dynamic_shapes, optimize=False, verbose=False)
         if optimize:
             optimize_graph(program.model)
+        program.model.metadata_props.update(metadata or {})
         program.save(str(path), external_data=external_data)
     return program

@@ -2,55 +2,44 @@
 
 :func:`quantize_model_dir` turns the fp32 graph of an exported directory into a QDQ graph
 (``onnxruntime.quantization.quantize_static``: uint8 activations, int8 per-channel weights,
-MinMax calibration) written as its own model directory beside the fp32 one (``1/model.onnx``,
-``config.pbtxt``, ``manifest.json``; no TorchScript). Only the weighted Conv / MatMul / Gemm
-nodes of the stages that carry the FLOPs are quantized (:data:`QUANTIZED_STAGES`); the
-voxelizer, the sparse encoder and its rule books, the LSS geometry and pooling, attention
-products and the coder stay fp32, so everything integer-valued or geometric is exact.
-Calibration frames go through the real preprocessing (``frame_inputs``): synthetic scenes by
-default, or the user's frames on disk. The manifest records the precision, the calibration
-set, the nodes quantized per stage and the drift against the fp32 graph on held-out frames.
+MinMax calibration one frame at a time: :func:`calibrate_min_max`) written as its own model
+directory beside the fp32 one (``1/model.onnx``, ``config.pbtxt``, ``manifest.json``; no
+TorchScript). Only the weighted Conv / MatMul / Gemm nodes of the stages that carry the FLOPs
+are quantized (:data:`QUANTIZED_STAGES`); the voxelizer, the sparse encoder and its rule
+books, the LSS geometry and pooling, attention products and the coder stay fp32, so
+everything integer-valued or geometric is exact. Calibration frames go through the real
+preprocessing (``frame_inputs``): synthetic scenes by default, or the user's frames on disk.
+The manifest records the precision, the calibration set, the nodes quantized per stage and
+the drift against the fp32 graph on held-out frames, which must stay within
+:data:`INT8_GATE` for the directory to be written.
 """
 from __future__ import annotations
 
 import ast
-import json
 import os
 import re
-import shutil
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from admap.config.presets import ADMapConfig
-from admap.deploy.runtime import MANIFEST, ONNX_FILE, ModelDir, OrtBackend, cpu_flags, sha256_file
+from admap.deploy.geometry import GEOMETRY_FILE
+from admap.deploy.model_dir import BINDING_KEY, ONNX_FILE, ModelDir, binding, write_manifest
+from admap.deploy.parity_frames import parity_frames
+from admap.deploy.runtime import OrtBackend, cpu_flags, geometry_planner
 from admap.deploy.triton import CONFIG_FILE as TRITON_CONFIG
 from admap.deploy.triton import triton_config
+from admap.modeling.stages import REST, stage_of
 
 WEIGHTED_OPS = ("Conv", "MatMul", "Gemm")
 CALIBRATION_SEED = 5000
 DRIFT_SEED = 9000
 
-# (stage, module-path prefixes as the exporter records them in each node's name scopes)
-STAGES = [("image backbone+FPN", ("model.img_backbone", "model.img_neck")),
-          ("DepthNet", ("model.pts_bbox_head.transformer.encoder.depth_net",)),
-          ("LSS convs", ("model.pts_bbox_head.transformer.encoder.downsample",)),
-          ("LSS geometry+pooling", ("model.pts_bbox_head.transformer.encoder",)),
-          ("voxelization", ("model.lidar_modal_extractor.voxelize",)),
-          ("sparse encoder", ("model.lidar_modal_extractor",)),
-          ("fuser", ("model.pts_bbox_head.transformer.fuser",)),
-          ("MPN", ("model.pts_bbox_head.neck",)),
-          ("decoder", ("model.pts_bbox_head.transformer.decoder", "model.pts_bbox_head.cls_branches",
-                       "model.pts_bbox_head.reg_branches", "model.pts_bbox_head.transformer.reference_points"))]
 QUANTIZED_STAGES = ("image backbone+FPN", "DepthNet", "LSS convs", "fuser", "MPN", "decoder")
-REST = "head+decode (rest)"
-# the voxelizer runs as a function of the lidar branch (no module scope of its own): its nodes
-# are told by the call in their stack trace
-VOXELIZER_CALLS = ("modeling/lidar/voxelize.py", "self.voxel_features(")
 
 
 class QuantizeError(RuntimeError):
@@ -58,16 +47,15 @@ class QuantizeError(RuntimeError):
 
 
 def node_stage(scopes: str | None) -> str:
-    """The stage of a node from its exporter name scopes (``pkg.torch.onnx.name_scopes``)."""
+    """The stage of a node (:func:`admap.modeling.stages.stage_of`) from its exporter name
+    scopes (``pkg.torch.onnx.name_scopes``: module paths under the export wrapper's ``model.``)."""
     if scopes:
         try:
             deepest = [s for s in ast.literal_eval(scopes) if isinstance(s, str) and s.startswith("model.")]
         except (ValueError, SyntaxError):
             deepest = []
-        path = deepest[-1] if deepest else ""
-        for stage, prefixes in STAGES:
-            if any(path == p or path.startswith(p + ".") for p in prefixes):
-                return stage
+        if deepest:
+            return stage_of(deepest[-1].removeprefix("model."))
     return REST
 
 
@@ -79,9 +67,7 @@ def node_stages(model) -> dict[str, str]:
     for node in model.graph.node:
         meta = {p.key: p.value for p in node.metadata_props}
         scopes = meta.get("pkg.torch.onnx.name_scopes")
-        trace = meta.get("pkg.torch.onnx.stack_trace", "")
-        out[node.name] = None if not scopes else \
-            "voxelization" if any(c in trace for c in VOXELIZER_CALLS) else node_stage(scopes)
+        out[node.name] = node_stage(scopes) if scopes else None
         for t in node.output:
             producer[t] = node.name
         for t in node.input:
@@ -102,15 +88,18 @@ def profile_stages(model) -> dict[str, str]:
     return {**{t: stages[n.name] for n in model.graph.node for t in n.output}, **stages}
 
 
-def profile_stage(name: str, stages: dict[str, str]) -> str:
-    """The stage of a node in an ONNX Runtime profile (``stages`` from :func:`profile_stages`):
-    its graph name, or the name of the node or tensor it was made from (ORT appends
-    ``/FusionName``, ``_token_N`` or ``_nchwc``)."""
-    base = name.split("/")[0]
+def profile_stage(name: str, stages: dict[str, str]) -> str | None:
+    """The stage of a node in a runtime profile (``stages`` from :func:`profile_stages`): its
+    graph name, or the name of the node or tensor it was made from (ONNX Runtime prefixes
+    ``fused `` and appends ``/FusionName``, ``_token_N`` or ``_nchwc``, OpenVINO appends
+    ``/WithoutBiases`` and the like).
+    None for a name that is none of these: the profile tables report such time apart from
+    the stages instead of giving it to :data:`REST`, the head's own nodes."""
+    base = name.split("/")[0].removeprefix("fused ")
     for candidate in (name, base, re.sub(r"_token_\d+$", "", base), re.sub(r"_nchwc$", "", base)):
         if candidate in stages:
             return stages[candidate]
-    return REST
+    return None
 
 
 def quantizable_nodes(model) -> dict[str, list[str]]:
@@ -134,17 +123,20 @@ def weighted_node_counts(model) -> dict[str, int]:
                         if n.op_type in WEIGHTED_OPS and len(n.input) > 1 and n.input[1] in inits))
 
 
-def calibration_frames(cfg: ADMapConfig, count: int, source: str | Path | None = None,
-                       seed: int = CALIBRATION_SEED) -> tuple[list[dict[str, np.ndarray]], dict]:
-    """Deploy inputs of the calibration frames and a description of the set: ``count``
+def calibration_inputs(cfg: ADMapConfig, count: int, source: str | Path | None = None,
+                       seed: int = CALIBRATION_SEED) -> tuple[Iterator[dict[str, np.ndarray]], dict]:
+    """Deploy inputs of the calibration frames, prepared one at a time as they are read (so
+    calibration holds one frame, whatever the count), and a description of the set: ``count``
     synthetic scenes (seeds ``seed``..), or the frames saved under ``source`` (one frame
     directory, or a directory of frame directories; the first ``count`` in name order)."""
     from admap.deploy.frame_inputs import frame_inputs
 
+    if count < 1:
+        raise QuantizeError(f"at least one calibration frame is needed, not {count}")
     if source is None:
         from admap.data.synthetic import generate_frame
 
-        frames = [frame_inputs(generate_frame(seed + i), cfg).arrays for i in range(count)]
+        frames = (frame_inputs(generate_frame(seed + i), cfg).arrays for i in range(count))
         return frames, {"source": "synthetic", "generator": "admap.data.synthetic.generate_frame",
                         "seeds": [seed + i for i in range(count)], "count": count}
     from admap.data.frame import FrameError, SensorFrame
@@ -153,16 +145,25 @@ def calibration_frames(cfg: ADMapConfig, count: int, source: str | Path | None =
     if not root.is_dir():
         raise QuantizeError(f"calibration directory not found: {root}")
     dirs = [root] if any(p.is_file() for p in root.iterdir()) else sorted(p for p in root.iterdir() if p.is_dir())
-    frames, names = [], []
-    for d in dirs[:count]:
+    dirs = dirs[:count]
+    if not dirs:
+        raise QuantizeError(f"no frame directories under {root}")
+
+    def load(d: Path) -> dict[str, np.ndarray]:
         try:
-            frames.append(frame_inputs(SensorFrame.load(d, cfg.camera_names), cfg).arrays)
+            return frame_inputs(SensorFrame.load(d, cfg.camera_names), cfg).arrays
         except (FrameError, OSError, ValueError) as exc:
             raise QuantizeError(f"calibration frame {d}: {exc}") from None
-        names.append(d.name)
-    if not frames:
-        raise QuantizeError(f"no frame directories under {root}")
-    return frames, {"source": "directory", "path": str(root.resolve()), "frames": names, "count": len(frames)}
+
+    return (load(d) for d in dirs), {"source": "directory", "name": root.name, "frames": [d.name for d in dirs],
+                                     "count": len(dirs)}
+
+
+def calibration_frames(cfg: ADMapConfig, count: int, source: str | Path | None = None,
+                       seed: int = CALIBRATION_SEED) -> tuple[list[dict[str, np.ndarray]], dict]:
+    """:func:`calibration_inputs` as a list (every frame in memory at once)."""
+    frames, desc = calibration_inputs(cfg, count, source, seed)
+    return list(frames), desc
 
 
 class FrameReader:
@@ -192,7 +193,7 @@ def element_agreement(cfg: ADMapConfig, reference: dict, got: dict, max_chamfer_
     elements (one to one, greedy by chamfer distance) with the same label and a chamfer
     distance of at most ``max_chamfer_m`` metres."""
     from admap.deploy.elements import elements_for
-    from admap.eval.chamfer_ap import chamfer_distance
+    from admap.eval.polylines import chamfer_distance
 
     ref, other = elements_for(cfg, reference), elements_for(cfg, got)
     if not ref:
@@ -225,70 +226,192 @@ def drift(reference: dict, got: dict, cfg: ADMapConfig | None = None) -> dict:
     return row
 
 
-def quantize_onnx(src: Path, dst: Path, reader: FrameReader, nodes: list[str], reduce_range: bool) -> None:
-    """``quantize_static`` in QDQ format with per-channel weights over the given nodes."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+def calibration_session(augmented: str | Path):
+    """The session over the calibrator's augmented graph: unoptimized as in
+    ``onnxruntime.quantization`` (the reduced tensors are those of the fp32 graph), but in
+    priority order. The default order keeps most activations alive until their ReduceMin /
+    ReduceMax run, several times the memory of plain inference; priority order runs each
+    reduction right after its tensor is made."""
+    import onnxruntime
+
+    so = onnxruntime.SessionOptions()
+    so.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_DISABLE_ALL
+    so.execution_order = onnxruntime.ExecutionOrder.PRIORITY_BASED
+    return onnxruntime.InferenceSession(str(augmented), sess_options=so, providers=["CPUExecutionProvider"])
+
+
+def calibrate_min_max(model: str | Path, frames: Iterable[dict[str, np.ndarray]], input_names: list[str],
+                      workdir: str | Path, op_types: tuple[str, ...] = WEIGHTED_OPS):
+    """MinMax ranges (``onnxruntime.quantization.TensorsData``) of the float inputs and outputs
+    of the ``op_types`` nodes over ``frames``, as ``quantize_static`` calibrates them, one frame
+    at a time: each frame's ranges come from ONNX Runtime's ``MinMaxCalibrater`` and are merged
+    with ``fmin`` / ``fmax`` (the ``nanmin`` / ``nanmax`` it takes over all frames at once), so
+    memory does not grow with the number of frames. The augmented graph goes to ``workdir``."""
+    from onnxruntime.quantization import CalibrationMethod, MinMaxCalibrater, TensorData, TensorsData
+
+    frames = iter(frames)
+    frame = next(frames, None)
+    if frame is None:
+        raise QuantizeError("no calibration frames")
+    calibrator = MinMaxCalibrater(Path(model), list(op_types),
+                                  augmented_model_path=str(Path(workdir) / "augmented.onnx"))
+    calibrator.augment_graph()
+    calibrator.infer_session = calibration_session(calibrator.augmented_model_path)
+    merged: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    while frame is not None:
+        calibrator.calibrate_tensors_range = None  # collect_data merges into it: keep this frame's ranges alone
+        calibrator.collect_data(FrameReader([frame], input_names))
+        frame = None  # released before the next one is prepared
+        for name, data in calibrator.compute_data().items():
+            low, high = data.range_value
+            if name in merged:
+                low, high = np.fmin(merged[name][0], low), np.fmax(merged[name][1], high)
+            merged[name] = (low, high)
+        frame = next(frames, None)
+    return TensorsData(CalibrationMethod.MinMax,
+                       {k: TensorData(lowest=lo, highest=hi) for k, (lo, hi) in merged.items()})
+
+
+def quantize_onnx(src: Path, dst: Path, frames: Iterable[dict[str, np.ndarray]], input_names: list[str],
+                  nodes: list[str], reduce_range: bool) -> None:
+    """``quantize_static`` in QDQ format with per-channel weights over the given nodes, on the
+    MinMax ranges of :func:`calibrate_min_max` (handed over as its calibration cache, so the
+    calibration session is gone before the quantizer loads the model)."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static, save_tensors_data
 
     dst.parent.mkdir(parents=True, exist_ok=True)
+    src = Path(src).resolve()
     with tempfile.TemporaryDirectory(prefix="admap_quant_") as tmp:
         cwd = os.getcwd()
-        os.chdir(tmp)  # the calibrator writes its augmented model to the working directory
+        os.chdir(tmp)  # nothing of ONNX Runtime's quantization tools lands in the caller's directory
         try:
-            quantize_static(str(Path(src).resolve()), str(Path(dst).resolve()), reader,
+            cache = Path(tmp) / "ranges.json"
+            save_tensors_data(calibrate_min_max(src, frames, input_names, tmp), cache)
+            quantize_static(str(src), str(Path(dst).resolve()), None,
                             quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
                             weight_type=QuantType.QInt8, per_channel=True, reduce_range=reduce_range,
                             nodes_to_quantize=nodes, op_types_to_quantize=list(WEIGHTED_OPS),
                             calibrate_method=CalibrationMethod.MinMax,
                             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
-                            calibration_providers=["CPUExecutionProvider"])
+                            calibration_cache_path=str(cache))
         finally:
             os.chdir(cwd)
 
 
+# The int8 drift gate: the worst value over the held-out frames of each figure of :func:`drift`
+# ("max": at most, "min": at least). The per-query maxima cover every query, low-scored ones
+# too, so they bound gross breakage (a stage that lost its range) rather than accuracy: the
+# shipped demo model keeps its mAP within the 0.01 budget while some low-scored queries move by
+# a few tenths of a logit. Decoded elements must mostly stay where they were (a matched element
+# is within 0.5 m with the same class).
+INT8_GATE = {"cls_logits.max_abs_err": ("max", 0.5), "pts_norm.max_abs_err": ("max", 0.1),
+             "elements_matched_0.5m": ("min", 0.7)}
+
+
+def check_drift(rows: list[dict], gate: dict | None = None) -> list[str]:
+    """The figures of ``rows`` (one :func:`drift` row per frame) beyond ``gate``
+    (default :data:`INT8_GATE`), as one line each; empty when every figure holds."""
+    gate = INT8_GATE if gate is None else gate
+    failures = []
+    for key, (kind, bound) in gate.items():
+        values = [row[key] for row in rows if key in row]
+        if not values:
+            failures.append(f"{key}: not measured")
+            continue
+        worst = max(values) if kind == "max" else min(values)
+        if (kind == "max" and not worst <= bound) or (kind == "min" and not worst >= bound):
+            failures.append(f"{key} {worst:.4g} {'>' if kind == 'max' else '<'} {bound:g}")
+    return failures
+
+
 def quantize_model_dir(model_dir: str | Path, out: str | Path | None = None, calibration: str | Path | None = None,
                        calibration_frames_count: int = 8, drift_frames: int = 2, threads: int | None = None,
-                       log=print) -> dict:
+                       gate: dict | None = None, log=print) -> dict:
     """Quantize an exported fp32 model directory into ``out`` (default ``<dir>_int8`` beside
-    it); returns the new directory's manifest."""
+    it); returns the new directory's manifest. Built beside ``out`` and swapped in only when
+    complete and within ``gate`` (:func:`check_drift`): a failure leaves an old ``out`` as it was."""
+    from admap.deploy.staging import StagingError, check_target, clean_stale, commit, discard, stage
+
+    md = ModelDir.open(model_dir)
+    out = Path(out) if out is not None else md.path.with_name(md.path.name + "_int8")
+    if out.resolve() == md.path.resolve():
+        raise QuantizeError("the int8 directory must differ from the fp32 one")
+    try:
+        target = check_target(out)
+    except StagingError as exc:
+        raise QuantizeError(str(exc)) from None
+    clean_stale(target)
+    staged = stage(target)
+    try:
+        manifest = quantize_into(md, staged, target.name, calibration, calibration_frames_count, drift_frames,
+                                 threads, gate, log)
+        ModelDir.open(staged, building=True)
+        commit(staged, target)
+    except BaseException:
+        discard(staged)
+        raise
+    log(f"int8 model -> {target}")
+    return manifest
+
+
+def quantize_into(md: ModelDir, out: Path, name: str, calibration: str | Path | None = None,
+                  calibration_frames_count: int = 8, drift_frames: int = 2, threads: int | None = None,
+                  gate: dict | None = None, log=print) -> dict:
+    """Write the int8 directory of the fp32 directory ``md`` into ``out`` (a build directory
+    that becomes the model directory ``name``); returns its manifest. Raises
+    :class:`QuantizeError` when the drift on the held-out frames is beyond ``gate``."""
     import onnx
     import onnxruntime
 
     t0 = time.perf_counter()
-    md = ModelDir.open(model_dir)
     if md.manifest.get("precision", "fp32") != "fp32":
         raise QuantizeError(f"{md.path} is already {md.manifest['precision']}; quantize the fp32 directory")
     cfg = ADMapConfig.from_dict(md.manifest["config"])
-    out = Path(out) if out is not None else md.path.with_name(md.path.name + "_int8")
-    if out.resolve() == md.path.resolve():
-        raise QuantizeError("the int8 directory must differ from the fp32 one")
-    if out.exists():
-        shutil.rmtree(out)
     fp32 = onnx.load(str(md.file("onnx")))
     nodes = quantizable_nodes(fp32)
     all_weighted = weighted_node_counts(fp32)
     del fp32
     log(f"calibrating on {calibration or 'synthetic frames'} ({calibration_frames_count} frames)")
-    frames, calib_desc = calibration_frames(cfg, calibration_frames_count, calibration)
+    frames, calib_desc = calibration_inputs(cfg, calibration_frames_count, calibration)
     reduce_range = reduce_range_needed()
     t = time.perf_counter()
-    quantize_onnx(md.file("onnx"), out / ONNX_FILE, FrameReader(frames, md.input_names),
+    planner = geometry_planner(md, threads)
+    graph_inputs = md.graph_input_names
+    if planner is not None:  # one frame at a time, with its (kept) plan
+        frames = (planner.feeds(f) for f in frames)
+    quantize_onnx(md.file("onnx"), out / ONNX_FILE, frames, graph_inputs,
                   [n for names in nodes.values() for n in names], reduce_range)
     quant_s = time.perf_counter() - t
-    del frames
+    manifest = {k: v for k, v in md.manifest.items()
+                if k not in ("torchscript", "parity", "files", "export", "variants", "model_id")}
+    manifest["precision"] = "int8"
     qmodel = onnx.load(str(out / ONNX_FILE))
     dequantized = {n.output[0] for n in qmodel.graph.node if n.op_type == "DequantizeLinear"}
     done = {n.name for n in qmodel.graph.node
             if n.op_type in WEIGHTED_OPS and all(i in dequantized for i in n.input[:2])}
     op_types = sorted({n.op_type for n in qmodel.graph.node})
+    kept = [p for p in qmodel.metadata_props if p.key != BINDING_KEY]
+    del qmodel.metadata_props[:]
+    qmodel.metadata_props.extend(kept)
+    qmodel.metadata_props.add(key=BINDING_KEY, value=binding(manifest))
+    onnx.save(qmodel, str(out / ONNX_FILE))
     del qmodel
+    files = [ONNX_FILE, TRITON_CONFIG]
+    if planner is not None:
+        # the same geometry graph, bound to the int8 manifest
+        geo = onnx.load(str(md.file("geometry")))
+        geo_props = [p for p in geo.metadata_props if p.key != BINDING_KEY]
+        del geo.metadata_props[:]
+        geo.metadata_props.extend(geo_props)
+        geo.metadata_props.add(key=BINDING_KEY, value=binding(manifest))
+        onnx.save(geo, str(out / GEOMETRY_FILE))
+        files.insert(1, GEOMETRY_FILE)
     q_per_stage = {st: {"weighted_nodes": count, "selected": len(nodes.get(st, [])),
                         "quantized": sum(n in done for n in nodes.get(st, []))} for st, count in all_weighted.items()}
     log(f"quantized {sum(r['quantized'] for r in q_per_stage.values())} nodes in {quant_s:.1f} s; drift check")
-    from admap.deploy.export import parity_frames
-
     held_out = parity_frames(cfg, [0] * drift_frames, seed=DRIFT_SEED)
-    ref_backend = OrtBackend(md, threads, spin=False)
-    q_backend = OrtBackend(out / ONNX_FILE, threads, spin=False)
+    ref_backend = OrtBackend(md, threads, spin=False, geometry=planner)
+    q_backend = OrtBackend(out / ONNX_FILE, threads, spin=False, geometry=planner)
     rows = []
     for frame in held_out:
         ref = ref_backend.run(frame)
@@ -298,21 +421,21 @@ def quantize_model_dir(model_dir: str | Path, out: str | Path | None = None, cal
         rows.append({"num_points": int(frame["points"].shape[0]) if "points" in frame else None,
                      **drift(ref, got, cfg)})
     del ref_backend, q_backend
-    (out / TRITON_CONFIG).write_text(triton_config(cfg, out.resolve().name))
-    files = {f: {"sha256": sha256_file(out / f), "bytes": (out / f).stat().st_size} for f in (ONNX_FILE, TRITON_CONFIG)}
-    manifest = {k: v for k, v in md.manifest.items() if k not in ("torchscript", "parity", "files", "export")}
+    gate = INT8_GATE if gate is None else gate
+    failures = check_drift(rows, gate)
+    if failures:
+        raise QuantizeError("int8 drift gate failed against the fp32 graph: " + "; ".join(failures))
+    (out / TRITON_CONFIG).write_text(triton_config(cfg, name))
     manifest.update({
-        "precision": "int8",
-        "model_id": f"{md.manifest.get('model_id', 'admap').rsplit('-', 1)[0]}_int8-{files[ONNX_FILE]['sha256'][:12]}",
-        "files": files,
         "onnx": {**{k: v for k, v in md.manifest["onnx"].items() if k != "external_data"}, "file": ONNX_FILE,
                  "op_types": op_types},
-        "triton": {**md.manifest.get("triton", {}), "file": TRITON_CONFIG, "model_name": out.resolve().name},
+        "triton": {**md.manifest.get("triton", {}), "file": TRITON_CONFIG, "model_name": name},
         "quantization": {
-            "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__})",
+            "tool": f"onnxruntime.quantization.quantize_static (onnxruntime {onnxruntime.__version__}) on "
+                    "MinMaxCalibrater ranges merged frame by frame",
             "format": "QDQ", "activations": "uint8, asymmetric, per tensor", "weights": "int8, symmetric, per channel",
             "reduce_range": reduce_range, "calibration_method": "MinMax", "calibration": calib_desc,
-            "fp32_model": {"path": str(md.path.resolve()), "model_id": md.manifest.get("model_id"),
+            "fp32_model": {"model_id": md.manifest.get("model_id"),
                            "sha256": md.manifest["files"][md.manifest["onnx"]["file"]]["sha256"]},
             "op_types": list(WEIGHTED_OPS), "quantized_stages": list(QUANTIZED_STAGES),
             "kept_fp32": "voxelization, sparse encoder (rules and matmuls), LSS geometry + pooling, attention "
@@ -320,13 +443,13 @@ def quantize_model_dir(model_dir: str | Path, out: str | Path | None = None, cal
                          "quantized stages",
             "nodes_per_stage": q_per_stage,
             "time_s": round(quant_s, 1)},
-        "parity": {"reference": "the fp32 graph on ONNX Runtime (CPU)", "gated": False,
+        "parity": {"reference": "the fp32 graph on ONNX Runtime (CPU)", "gated": True,
+                   "gate": {k: {kind: bound} for k, (kind, bound) in gate.items()},
                    "frames": rows, "held_out": f"synthetic seeds {DRIFT_SEED}..{DRIFT_SEED + drift_frames - 1}"},
         "export": {"timings": {"total_s": round(time.perf_counter() - t0, 2)}},
     })
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1))
-    log(f"int8 model -> {out}")
-    return manifest
+    base = str(md.manifest.get("model_id") or f"admap_{cfg.name}").rsplit("-", 1)[0]
+    return write_manifest(out, manifest, files, f"{base}_int8")
 
 
 def worst_drift(manifest: dict) -> dict:

@@ -1,107 +1,50 @@
-"""Runtime backends over an exported model directory: ONNX Runtime, OpenVINO, TorchScript, eager.
+"""Torch-free runtime backends over an exported model directory: ONNX Runtime and OpenVINO.
 
 Every backend takes the deploy inputs as a dict of numpy arrays (names and shapes of
 ``manifest['inputs']``) and returns the outputs as a dict of numpy arrays, so the service
-and the benchmarks can swap them freely. Opening a directory verifies its manifest and the
-sha256 of every file it lists; nothing from the directory is unpickled.
+and the benchmarks can swap them freely. :func:`open_backend` opens a directory through
+:meth:`ModelDir.open` (every file, hash, spec and bound field checked) and loads torch only
+for the TorchScript backend (:mod:`admap.deploy.torch_runtime`): the ONNX Runtime service
+never imports it. A directory with a geometry graph feeds its main graph the LSS cell plan
+of each frame's calibration through a :class:`~admap.deploy.geometry.GeometryPlanner`
+(``geometry_cache``: kept per calibration, or made every frame).
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-# the files of an exported model directory (admap.deploy.export and quantize write them)
-MANIFEST = "manifest.json"
-ONNX_FILE = "1/model.onnx"
-ONNX_DATA_FILE = "1/model.onnx.data"
-TS_FILE = "model.ts"
+from admap.deploy.cpu import cpu_flags, num_threads
+from admap.deploy.geometry import GeometryPlanner, ort_cell_index
+from admap.deploy.model_dir import MANIFEST, ONNX_DATA_FILE, ONNX_FILE, TS_FILE, ModelDir, ModelDirError, sha256_file
+from admap.structures.cell_plan import PLAN_INPUTS
 
-
-class ModelDirError(RuntimeError):
-    """The model directory is missing, incomplete or does not match its manifest."""
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-@dataclass
-class ModelDir:
-    path: Path
-    manifest: dict
-
-    @classmethod
-    def open(cls, path: str | Path, verify: bool = True) -> ModelDir:
-        path = Path(path)
-        mpath = path / MANIFEST
-        if not path.is_dir():
-            raise ModelDirError(f"model directory not found: {path}")
-        if not mpath.is_file():
-            raise ModelDirError(f"{path}: no {MANIFEST}; not an exported admap model directory "
-                                "(make one with export/to_onnx.py)")
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ModelDirError(f"{mpath}: not valid JSON ({exc})") from None
-        if manifest.get("format") != "admap-model":
-            raise ModelDirError(f"{mpath}: format {manifest.get('format')!r} is not 'admap-model'")
-        for key in ("inputs", "outputs", "files", "config", "class_names", "camera_names", "onnx"):
-            if key not in manifest:
-                raise ModelDirError(f"{mpath}: missing {key!r}")
-        md = cls(path, manifest)
-        if verify:
-            md.verify()
-        return md
-
-    def verify(self) -> None:
-        for name, info in self.manifest["files"].items():
-            f = self.path / name
-            if not f.is_file():
-                raise ModelDirError(f"{self.path}: {name} listed in the manifest is missing")
-            if sha256_file(f) != info.get("sha256"):
-                raise ModelDirError(f"{self.path}: {name} does not match its sha256 in the manifest "
-                                    "(modified or from another export)")
-
-    def file(self, key: str) -> Path:
-        return self.path / self.manifest[key]["file"]
-
-    @property
-    def input_names(self) -> list[str]:
-        return [s["name"] for s in self.manifest["inputs"]]
-
-    @property
-    def output_names(self) -> list[str]:
-        return [s["name"] for s in self.manifest["outputs"]]
-
-
-def _threads(threads: int | None) -> int:
-    return threads or int(os.environ.get("ADMAP_THREADS", 0)) or (os.cpu_count() or 1)
-
-
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags (``/proc/cpuinfo``); empty where unknown."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
+__all__ = ["BACKENDS", "MANIFEST", "ONNX_DATA_FILE", "ONNX_FILE", "TS_FILE", "ModelDir", "ModelDirError",
+           "OpenVinoBackend", "OpenVinoInt8Backend", "OrtBackend", "cpu_flags", "geometry_planner", "int8_variant",
+           "open_backend", "sha256_file"]
 
 
 def _onnx_path(model: ModelDir | Path) -> Path:
     return model.file("onnx") if isinstance(model, ModelDir) else Path(model)
+
+
+def geometry_planner(model: ModelDir, threads: int | None = None, cache: bool = True) -> GeometryPlanner | None:
+    """The planner of ``model``'s geometry graph (ONNX Runtime), None for a directory without one."""
+    section = model.manifest.get("geometry")
+    if section is None:
+        return None
+    return GeometryPlanner(ort_cell_index(model.file("geometry"), num_threads(threads)), section["plan"], cache=cache)
+
+
+def _planner(model: ModelDir | Path, threads, geometry, cache: bool, graph_inputs: list[str]) -> GeometryPlanner | None:
+    if geometry is None and isinstance(model, ModelDir):
+        geometry = geometry_planner(model, threads, cache)
+    if geometry is None and set(PLAN_INPUTS) & set(graph_inputs):
+        raise ValueError(f"{model}: the graph takes the LSS cell plan {list(PLAN_INPUTS)}; open it through its "
+                         "model directory, or pass geometry= (an admap.deploy.geometry.GeometryPlanner)")
+    return geometry
 
 
 class OrtBackend:
@@ -114,15 +57,18 @@ class OrtBackend:
     name = "ort"
 
     def __init__(self, model: ModelDir | Path, threads: int | None = None, spin: bool = True,
-                 profile: str | None = None):
-        """``model``: an opened model directory, or the path of an ONNX file (the exporter's
-        parity gate runs the graph before the directory has its manifest). ``profile``: a
-        file prefix for ONNX Runtime's per-node profile (the harness's stage table)."""
+                 profile: str | None = None, optimized: str | None = None,
+                 geometry: GeometryPlanner | None = None, geometry_cache: bool = True):
+        """``model``: an opened model directory, or the path of an ONNX file with its
+        ``geometry`` planner (the exporter's parity gate runs the graph before the directory
+        has its manifest). ``profile``: a file prefix for ONNX Runtime's per-node profile;
+        ``optimized``: a path to write the optimized graph to, its weights beside it as
+        external data (the harness's stage table maps the nodes ONNX Runtime made through it)."""
         import onnxruntime as ort
 
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.intra_op_num_threads = _threads(threads)
+        so.intra_op_num_threads = num_threads(threads)
         so.inter_op_num_threads = 1
         for key, value in ORT_MEMORY_OPTIONS.get("session", {}).items():
             setattr(so, key, value)
@@ -133,12 +79,21 @@ class OrtBackend:
         if profile:
             so.enable_profiling = True
             so.profile_file_prefix = profile
+        if optimized:
+            so.optimized_model_filepath = optimized
+            # errors only: ONNX Runtime warns that a graph saved at this level suits this CPU alone,
+            # and this one is read for its node names on this CPU
+            so.log_severity_level = 3
+            so.add_session_config_entry("session.optimized_model_external_initializers_file_name",
+                                        Path(optimized).name + ".data")
         self.session = ort.InferenceSession(str(_onnx_path(model)), so, providers=["CPUExecutionProvider"])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
+        self.geometry = _planner(model, threads, geometry, geometry_cache, self.input_names)
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        out = self.session.run(None, {k: np.ascontiguousarray(inputs[k]) for k in self.input_names})
+        feeds = self.geometry.feeds(inputs) if self.geometry is not None else inputs
+        out = self.session.run(None, {k: np.ascontiguousarray(feeds[k]) for k in self.input_names})
         return dict(zip(self.output_names, out))
 
 
@@ -151,83 +106,51 @@ class OpenVinoBackend:
 
     name = "openvino"
 
-    def __init__(self, model: ModelDir | Path, threads: int | None = None, precision: str = "f32"):
+    def __init__(self, model: ModelDir | Path, threads: int | None = None, precision: str = "f32",
+                 profile: bool = False, geometry: GeometryPlanner | None = None, geometry_cache: bool = True):
+        """``profile``: per-layer performance counters on (``PERF_COUNT``), read with
+        ``self.request.get_profiling_info()`` (the harness's stage table); off for serving."""
         import openvino as ov
 
         core = ov.Core()
-        config = {"INFERENCE_NUM_THREADS": _threads(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+        config = {"INFERENCE_NUM_THREADS": num_threads(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
                   "INFERENCE_PRECISION_HINT": precision}
+        if profile:
+            config["PERF_COUNT"] = True
         self.compiled = core.compile_model(core.read_model(str(_onnx_path(model))), "CPU", config)
         self.request = self.compiled.create_infer_request()
         self.input_names = [p.get_any_name() for p in self.compiled.inputs]
         self.output_names = [p.get_any_name() for p in self.compiled.outputs]
+        self.geometry = _planner(model, threads, geometry, geometry_cache, self.input_names)
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        res = self.request.infer({k: np.ascontiguousarray(inputs[k]) for k in self.input_names})
+        feeds = self.geometry.feeds(inputs) if self.geometry is not None else inputs
+        res = self.request.infer({k: np.ascontiguousarray(feeds[k]) for k in self.input_names})
         return {name: np.array(res[port]) for name, port in zip(self.output_names, self.compiled.outputs)}
 
 
-class TorchBackend:
-    """Shared numpy-in/numpy-out wrapper: subclasses set the names and implement ``_call``."""
 
-    input_names: list[str]
-    output_names: list[str]
-
-    def _call(self, *args):
-        raise NotImplementedError
-
-    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        import torch
-
-        args = [torch.from_numpy(np.ascontiguousarray(inputs[k])) for k in self.input_names]
-        with torch.inference_mode():
-            out = self._call(*args)
-        return {k: v.numpy() for k, v in zip(self.output_names, out)}
+def int8_variant(model: ModelDir) -> ModelDir:
+    """The int8 directory of ``model``: itself when it is one, else the sibling its manifest
+    names under ``variants.int8.dir`` (opened and verified)."""
+    if model.manifest.get("precision") == "int8":
+        return model
+    rel = model.manifest.get("variants", {}).get("int8", {}).get("dir")
+    if not isinstance(rel, str) or not rel.startswith("../") or "/" in rel[3:] or rel[3:] in ("", ".", ".."):
+        raise ModelDirError(f"{model.path}: no int8 directory beside it (variants.int8.dir {rel!r}); export "
+                            "with --precision int8")
+    return ModelDir.open(model.path.parent / rel[3:])
 
 
-class TorchScriptBackend(TorchBackend):
-    """The exported ``model.ts``; needs only torch."""
+class OpenVinoInt8Backend(OpenVinoBackend):
+    """OpenVINO over the int8 QDQ directory (the one ONNX Runtime's int8 backend runs): the
+    plugin fuses each QuantizeLinear / DequantizeLinear pair into its int8 kernels."""
 
-    name = "ts"
+    name = "openvino-int8"
 
-    def __init__(self, model: ModelDir | Path, threads: int | None = None,
-                 input_names: list[str] | None = None, output_names: list[str] | None = None):
-        """``model``: an opened model directory, or the path of a TorchScript file with its
-        ``input_names`` / ``output_names``."""
-        import torch
-
-        torch.set_num_threads(_threads(threads))
-        if isinstance(model, ModelDir):
-            path, input_names, output_names = model.file("torchscript"), model.input_names, model.output_names
-        elif input_names is None or output_names is None:
-            raise ValueError("a TorchScript file needs its input_names and output_names")
-        else:
-            path = Path(model)
-        self.module = torch.jit.load(str(path), map_location="cpu").eval()
-        self.input_names, self.output_names = list(input_names), list(output_names)
-
-    def _call(self, *args):
-        return self.module(*args)
-
-
-class EagerBackend(TorchBackend):
-    """The admap PyTorch model itself (stripped deploy model unless given otherwise)."""
-
-    name = "torch"
-
-    def __init__(self, model, threads: int | None = None):
-        import torch
-
-        from admap.deploy.strip import DeployModule, set_exportable
-
-        torch.set_num_threads(_threads(threads))
-        # eager PyTorch runs the eager formulation; a stripped model comes in the export one
-        # (switched in place: the backend owns the model it is given)
-        self.module = DeployModule(set_exportable(model, False)).eval()
-        self.input_names, self.output_names = self.module.input_names, self.module.output_names
-
-    def _call(self, *args):
-        return self.module(*args)
+    def __init__(self, model: ModelDir, threads: int | None = None, profile: bool = False,
+                 geometry_cache: bool = True):
+        super().__init__(int8_variant(model), threads, profile=profile, geometry_cache=geometry_cache)
 
 
 # Session settings of OrtBackend. The CPU arena is off: it keeps the largest activations of a
@@ -236,12 +159,24 @@ class EagerBackend(TorchBackend):
 # cost next to nothing here and the int8 kernels need them for speed.
 ORT_MEMORY_OPTIONS = {"session": {"enable_cpu_mem_arena": False}, "config": {}}
 
-BACKENDS = {"ort": OrtBackend, "ts": TorchScriptBackend, "openvino": OpenVinoBackend}
+def _torchscript(model: ModelDir, threads: int | None = None, geometry_cache: bool = True):
+    """:class:`admap.deploy.torch_runtime.TorchScriptBackend`, imported by name when asked for:
+    this module and the ONNX Runtime / OpenVINO paths never import torch."""
+    import importlib
+
+    module = importlib.import_module("admap.deploy.torch_runtime")
+    return module.TorchScriptBackend(model, threads, geometry_cache=geometry_cache)
 
 
-def open_backend(model_dir: str | Path | ModelDir, backend: str = "ort", threads: int | None = None):
-    """A backend over an exported model directory (hashes verified)."""
+BACKENDS = {"ort": OrtBackend, "ts": _torchscript, "openvino": OpenVinoBackend,
+            "openvino-int8": OpenVinoInt8Backend}
+
+
+def open_backend(model_dir: str | Path | ModelDir, backend: str = "ort", threads: int | None = None,
+                 geometry_cache: bool = True):
+    """A backend over an exported model directory (opened and verified by :meth:`ModelDir.open`);
+    ``geometry_cache``: keep the LSS plan per calibration (off: make it every frame)."""
     md = model_dir if isinstance(model_dir, ModelDir) else ModelDir.open(model_dir)
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {backend!r}")
-    return BACKENDS[backend](md, threads)
+    return BACKENDS[backend](md, threads, geometry_cache=geometry_cache)

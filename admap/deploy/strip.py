@@ -24,9 +24,11 @@ from collections import OrderedDict
 import torch
 from torch import nn
 
-from admap.deploy.specs import input_specs, output_specs
 from admap.modeling.checkpoint import DEAD_PREFIXES, LoadReport
 from admap.modeling.model import ADMap
+from admap.modeling.stages import stage_flops
+from admap.structures.cell_plan import GEOMETRY_INPUTS, GEOMETRY_OUTPUT, PLAN_INPUTS
+from admap.structures.specs import input_specs, output_specs
 
 GRID_MASK = "GridMask image augmentation (training only; has no parameters)"
 
@@ -231,26 +233,12 @@ class OfficialInference(nn.Module):
         return tuple(out[k] for k in self.output_names)
 
 
-def official_backend(model: ADMap):
-    """A numpy-in/numpy-out backend (``.run(frame)``, as :mod:`admap.deploy.runtime`'s) over
-    :class:`OfficialInference` of ``model`` (used as is: eager formulation expected)."""
-    from admap.deploy.runtime import TorchBackend
-
-    class _Official(TorchBackend):
-        name = "official"
-
-        def __init__(self, module: OfficialInference):
-            self.module = module
-            self.input_names, self.output_names = module.input_names, module.output_names
-
-        def _call(self, *args):
-            return self.module(*args)
-
-    return _Official(OfficialInference(model))
-
-
 class DeployModule(nn.Module):
-    """Positional inputs and a tuple of outputs in the export order of :mod:`admap.deploy.specs`.
+    """Positional inputs and a tuple of outputs in the export order of :mod:`admap.structures.specs`.
+
+    ``planned``: the deploy graphs' form, whose LSS takes its cell plan as inputs after the
+    sensor inputs (:data:`admap.structures.cell_plan.PLAN_INPUTS`, made per calibration from
+    :meth:`cell_index`, the geometry graph); otherwise the sensor inputs alone.
 
     The wrapped model's parameters are frozen (``requires_grad=False``, in place: the deploy
     module owns the model it is given). A module traced from it then holds no leaf that
@@ -260,22 +248,45 @@ class DeployModule(nn.Module):
     never meet a tensor autograd must track.
     """
 
-    def __init__(self, model: ADMap):
+    def __init__(self, model: ADMap, planned: bool = False):
         super().__init__()
         model.requires_grad_(False)
         self.model = model
-        self.input_names = [s.name for s in input_specs(model.cfg)]
+        self.planned = bool(planned)
+        self.sensor_names = [s.name for s in input_specs(model.cfg)]
+        self.input_names = self.sensor_names + (list(PLAN_INPUTS) if planned else [])
         self.output_names = [s.name for s in output_specs(model.cfg)]
 
-    def forward(self, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points=None):
-        out = self.model.forward_deploy(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
+    def forward(self, *args):
+        if len(args) != len(self.input_names):
+            raise TypeError(f"DeployModule takes {self.input_names}, got {len(args)} inputs")
+        n = len(self.sensor_names)
+        sensors, plan = args[:n], (args[n:] if self.planned else None)
+        out = self.model.forward_deploy(*sensors, plan_inputs=plan)
         return tuple(out[k] for k in self.output_names)
+
+    def cell_index(self, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego):
+        """The geometry graph: the flat cell of every frustum entry (``lss_cell_index``)."""
+        cfg = self.model.cfg
+        feat_hw = tuple(s // cfg.feat_down_sample for s in cfg.image_size)
+        return self.model.pts_bbox_head.transformer.encoder.cell_index(
+            camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, tuple(cfg.image_size), feat_hw)
+
+
+class GeometryModule(nn.Module):
+    """:meth:`DeployModule.cell_index` as a module of its own: what the geometry graph exports."""
+
+    def __init__(self, deploy: DeployModule):
+        super().__init__()
+        self.deploy = deploy
+        self.input_names = list(GEOMETRY_INPUTS)
+        self.output_names = [GEOMETRY_OUTPUT]
+
+    def forward(self, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego):
+        return self.deploy.cell_index(camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego)
 
 
 def count_flops(model: ADMap, inputs: dict[str, torch.Tensor]) -> float:
-    """Floating-point operations (multiply-add = 2) of one deploy forward, counted by torch."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model.forward_deploy(**inputs)
-    return float(counter.get_total_flops())
+    """Floating-point operations (multiply-add = 2) of one deploy forward, counted by torch
+    (the sum of :func:`admap.modeling.stages.stage_flops`)."""
+    return float(sum(stage_flops(model, inputs).values()))

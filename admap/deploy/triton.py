@@ -1,7 +1,7 @@
 """A model directory as a Triton Inference Server model-repository entry.
 
 :func:`triton_config` writes the ``config.pbtxt`` for Triton's onnxruntime backend from
-:mod:`admap.deploy.specs`; :func:`check_triton_entry` checks a directory against the rules
+:mod:`admap.structures.specs`; :func:`check_triton_entry` checks a directory against the rules
 Triton applies when it loads a model from a repository:
 
 * the configured ``name``, when given, equals the directory's name (Triton refuses the
@@ -22,11 +22,12 @@ import sys
 from pathlib import Path
 
 from admap.config.presets import ADMapConfig
-from admap.deploy.specs import input_specs, output_specs
+from admap.structures.cell_plan import plan_specs
+from admap.structures.specs import input_specs, output_specs
 
 CONFIG_FILE = "config.pbtxt"
 DEFAULT_FILENAME = "model.onnx"
-_TRITON_TYPES = {"float32": "TYPE_FP32", "int64": "TYPE_INT64"}
+_TRITON_TYPES = {"float32": "TYPE_FP32", "int64": "TYPE_INT64", "int32": "TYPE_INT32"}
 # backend -> (platforms it serves, default model file names)
 _BACKENDS = {
     "onnxruntime": (("onnxruntime_onnx",), ("model.onnx",)),
@@ -44,14 +45,16 @@ def triton_config(cfg: ADMapConfig, name: str | None) -> str:
     """Triton model configuration (text protobuf) for the onnxruntime backend.
 
     ``name`` must be the name of the model-repository directory the config goes into;
-    ``None`` leaves the name out, and Triton then takes the directory's name.
+    ``None`` leaves the name out, and Triton then takes the directory's name. The inputs are
+    the graph's: the sensor inputs and the LSS cell plan, which a Triton client makes from the
+    directory's geometry graph (``admap.deploy.geometry.GeometryPlanner``).
     """
     def dims(shape):
         return ", ".join(str(d) if isinstance(d, int) else "-1" for d in shape)
 
     lines = [] if name is None else [f'name: "{name}"']
     lines += ['backend: "onnxruntime"', "max_batch_size: 0"]
-    for kind, specs in (("input", input_specs(cfg)), ("output", output_specs(cfg))):
+    for kind, specs in (("input", input_specs(cfg) + plan_specs(cfg)), ("output", output_specs(cfg))):
         lines.append(f"{kind} [")
         body = [f'  {{\n    name: "{s.name}"\n    data_type: {_TRITON_TYPES[s.dtype]}\n'
                 f'    dims: [ {dims(s.shape)} ]\n  }}' for s in specs]
@@ -122,12 +125,21 @@ def _check_tensors(pb2, kind: str, tensors, problems: list[str]) -> None:
             problems.append(f"{label}: dims {list(t.dims)} must be positive or -1 (dynamic), got {bad}")
 
 
-def check_triton_entry(model_dir: str | Path) -> list[str]:
+def check_triton_entry(model_dir: str | Path, admap_model: bool = True) -> list[str]:
     """Problems that would stop Triton from loading ``model_dir`` as a model-repository
-    entry served by :func:`triton_config`'s backend; an empty list when there are none."""
+    entry served by :func:`triton_config`'s backend; an empty list when there are none.
+    ``admap_model``: the entry is an exported admap directory, verified first as every consumer
+    verifies it (:meth:`admap.deploy.model_dir.ModelDir.open`); False checks only Triton's rules."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
         return [f"{model_dir}: not a directory"]
+    if admap_model:
+        from admap.deploy.model_dir import ModelDir, ModelDirError
+
+        try:
+            ModelDir.open(model_dir)
+        except ModelDirError as exc:
+            return [str(exc)]
     cfg_path = model_dir / CONFIG_FILE
     if not cfg_path.is_file():
         return [f"{CONFIG_FILE}: missing in {model_dir}"]

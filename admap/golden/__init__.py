@@ -107,6 +107,14 @@ class Fixture:
         return out
 
 
+def is_module_fixture(path: str | Path) -> bool:
+    """``path`` holds a module fixture (``meta.json`` naming an ``official_class``); a data-loading
+    fixture such as ``data_nuscenes`` has a meta.json of its own layout and is checked by the
+    dataset readers' tests instead."""
+    meta = Path(path) / "meta.json"
+    return meta.exists() and "official_class" in json.loads(meta.read_text())
+
+
 def load_strict(module: torch.nn.Module, state_dict: dict[str, torch.Tensor],
                 ignore_prefixes: tuple[str, ...] = ()) -> None:
     """Load a state_dict, failing on any missing, unexpected or mis-shaped key.

@@ -10,23 +10,31 @@ import argparse
 import sys
 from pathlib import Path
 
-from admap.golden import FixtureError, run_fixture
+from admap.golden import FixtureError, is_module_fixture, run_fixture
 
 
 def _fixture_dirs(paths: list[str]) -> list[Path]:
     out = []
     for p in map(Path, paths):
         if (p / "meta.json").exists():
+            if not is_module_fixture(p):
+                raise FixtureError(f"{p}: a data-loading fixture (no official_class), checked by "
+                                   "tests/data/test_official_loader_fixture.py, not a module fixture")
             out.append(p)
         elif p.is_dir():
-            out.extend(sorted(d for d in p.iterdir() if (d / "meta.json").exists()))
+            for d in sorted(d for d in p.iterdir() if (d / "meta.json").exists()):
+                if is_module_fixture(d):
+                    out.append(d)
+                else:
+                    print(f"{d.name}: data-loading fixture, checked by the dataset reader tests "
+                          "(tests/data/test_official_loader_fixture.py)")
         else:
             raise FixtureError(f"{p}: not a fixture directory")
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m admap.golden", description=__doc__,
+def main(argv: list[str] | None = None, prog: str = "python -m admap.golden") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dirs", nargs="+", help="fixture directory or folder of fixtures")
     args = ap.parse_args(argv)

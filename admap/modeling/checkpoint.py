@@ -7,9 +7,10 @@ anything else (unknown key, shape mismatch, missing weight) is an error naming t
 """
 from __future__ import annotations
 
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Mapping
 
 import numpy as np
 import torch
@@ -52,17 +53,31 @@ def _safe_globals() -> list:
     return out
 
 
+def _refusal(exc: Exception) -> str:
+    """Why torch refused the file, without its advice to retry with ``weights_only=False``
+    (that would run whatever code the file carries)."""
+    text = str(exc)
+    found = re.search(r"GLOBAL ([\w.]+)", text)
+    if found:
+        return (f"it references {found.group(1)}: the file carries code or a type that is not plain data, "
+                "and a weights-only load refuses it without running it")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "weights_only" not in ln
+             and "arbitrary code" not in ln]
+    return f"{type(exc).__name__}: {lines[0][:300]}" if lines else type(exc).__name__
+
+
 def read_checkpoint(path: str | Path) -> dict:
     """The raw checkpoint dict, read with ``weights_only=True``."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint not found: {path}")
+    if path.is_file() and path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: the file is empty (0 bytes); not a checkpoint")
     try:
         with torch.serialization.safe_globals(_safe_globals()):
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle errors, zip errors, refused globals
-        raise CheckpointError(f"{path}: not a loadable weights-only checkpoint ({type(exc).__name__}: "
-                              f"{str(exc).splitlines()[0][:300]})") from None
+        raise CheckpointError(f"{path}: not a loadable weights-only checkpoint ({_refusal(exc)})") from None
     if not isinstance(obj, Mapping):
         raise CheckpointError(f"{path}: expected a dict checkpoint, got {type(obj).__name__}")
     return dict(obj)

@@ -11,11 +11,14 @@ plain formulations of the layers (``exportable=True``), which ONNX Runtime sched
 * ``ONEDNN_LINEAR`` / ``ONEDNN_MIN_CHANNELS`` / ``ONEDNN_MIN_ROWS``: whether and from which
   GEMM shape oneDNN's fused linear replaces MKL's GEMM;
 * ``workspace``: the per-thread gather buffer, ``block_rows``: rows per gathered block;
-* ``packed_weights``: oneDNN-packed weights kept per module across calls.
+* ``packed_weights``: oneDNN-packed weights kept per module across calls;
+* ``csr_cell_sums``: the LSS cell sums of the eager formulation as one sparse (cells x
+  pixels) times dense (pixels x C) product (MKL's CSR kernel where torch has it).
 """
 from __future__ import annotations
 
 import threading
+import warnings
 import weakref
 from typing import TYPE_CHECKING
 
@@ -25,8 +28,17 @@ from torch import Tensor, nn
 if TYPE_CHECKING:
     from admap.modeling.lidar.sparse_conv import TapPlan
 
-__all__ = ["GATHER_BLOCK_ELEMENTS", "ONEDNN_LINEAR", "ONEDNN_MIN_CHANNELS", "ONEDNN_MIN_ROWS",
-           "block_rows", "workspace", "packed_weights", "planned_matmul"]
+__all__ = [
+    "GATHER_BLOCK_ELEMENTS",
+    "ONEDNN_LINEAR",
+    "ONEDNN_MIN_CHANNELS",
+    "ONEDNN_MIN_ROWS",
+    "block_rows",
+    "csr_cell_sums",
+    "packed_weights",
+    "planned_matmul",
+    "workspace",
+]
 
 
 GATHER_BLOCK_ELEMENTS = 1 << 21
@@ -136,7 +148,7 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
     gathers from without a copy. ``packed`` keeps oneDNN's packed weights per tap span across
     calls (see ``packed_weights``).
     """
-    k, cin, cout = weight.shape
+    _k, cin, cout = weight.shape
     table = _zero_padded(features)
     store = _padded_empty(features, plan.rows, cout)
     out = store[:plan.rows]
@@ -175,3 +187,15 @@ def planned_matmul(features: Tensor, plan: TapPlan, weight: Tensor, bias: Tensor
     final = _padded_empty(features, plan.rows, cout)
     torch.index_select(out, 0, plan.inverse, out=final[:plan.rows])
     return final[:plan.rows]
+
+
+def csr_cell_sums(values: Tensor, columns: Tensor, crow: Tensor, table: Tensor) -> Tensor:
+    """``W @ table`` for the CSR matrix W (len(crow) - 1 rows, one per cell, sorted
+    entries ``values`` at table rows ``columns``): each cell the sum of its own entries,
+    without the (entries, C) features. Inference only: torch's backward through it drops
+    duplicate (cell, column) entries."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        w = torch.sparse_csr_tensor(crow, columns, values, size=(crow.numel() - 1, table.shape[0]),
+                                    check_invariants=False)
+    return w @ table

@@ -20,14 +20,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from admap.config.presets import ADMapConfig, get_config
+from admap.config.presets import ADMapConfig
+from admap.config.resolve import resolve_config
 from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
+from admap.modeling.bicubic import bicubic_resize
 from admap.modeling.camera.fpn import FPN
-from admap.modeling.fuser import ConvFuser
-from admap.modeling.transformer.head import MapTRHead
-from admap.deploy.specs import validate_inputs
 from admap.modeling.camera.lss import LSSTransform
 from admap.modeling.camera.resnet import ResNet
+from admap.modeling.fuser import ConvFuser
+from admap.modeling.inputs import validate_inputs
+from admap.modeling.transformer.head import MapTRHead
 
 
 def _intrinsics4x4(k: torch.Tensor) -> torch.Tensor:
@@ -65,16 +67,7 @@ class ADMap(nn.Module):
         if cfg.fusion:
             from admap.modeling.lidar.branch import LidarBranch
 
-            self.lidar_modal_extractor = LidarBranch(
-                voxelize=dict(max_num_points=cfg.max_points_per_voxel,
-                              point_cloud_range=list(cfg.lidar_range),
-                              voxel_size=list(cfg.lidar_voxel_size), max_voxels=list(cfg.max_voxels)),
-                backbone=dict(in_channels=cfg.lidar_in_channels, sparse_shape=list(cfg.sparse_shape),
-                              base_channels=cfg.sparse_base_channels,
-                              output_channels=cfg.sparse_output_channels, order=("conv", "norm", "act"),
-                              encoder_channels=cfg.sparse_encoder_channels,
-                              encoder_paddings=cfg.sparse_encoder_paddings, block_type="basicblock"),
-                exportable=exportable)
+            self.lidar_modal_extractor = LidarBranch.from_config(cfg, exportable=exportable)
             fuser = ConvFuser(in_channels=[cfg.embed_dims, cfg.lidar_bev_channels],
                               out_channels=cfg.embed_dims)
         neck = None
@@ -106,18 +99,22 @@ class ADMap(nn.Module):
         return self.lidar_modal_extractor(points)
 
     def fuse(self, cam_bev: torch.Tensor, lidar_bev: torch.Tensor) -> torch.Tensor:
-        """Official get_bev_features: (x, y) -> (y, x), bicubic resize to the BEV size, ConvFuser."""
+        """Official get_bev_features: (x, y) -> (y, x), bicubic resize to the BEV size, ConvFuser.
+
+        The resize is torch's bicubic (``align_corners=False``) written as two matrix products
+        (``admap.modeling.bicubic``): the same values to float32 rounding, at GEMM rate.
+        """
         lidar = lidar_bev.permute(0, 1, 3, 2)
-        lidar = F.interpolate(lidar, size=(self.cfg.bev_h, self.cfg.bev_w), mode="bicubic",
-                              align_corners=False)
+        lidar = bicubic_resize(lidar, (self.cfg.bev_h, self.cfg.bev_w))
         return self.pts_bbox_head.transformer.fuser([cam_bev, lidar])
 
     def bev(self, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points=None,
-            return_intermediates: bool = False):
+            return_intermediates: bool = False, plan_inputs=None):
+        """``plan_inputs``: the deploy graph's LSS plan (:meth:`LSSTransform.forward`)."""
         feats = self.image_features(img)
         lss = self.pts_bbox_head.transformer.encoder(
             feats, camera2ego, _intrinsics4x4(camera_intrinsics), img_aug_matrix, lidar2ego,
-            tuple(self.cfg.image_size))
+            tuple(self.cfg.image_size), plan_inputs=plan_inputs)
         bev = cam_bev = lss["bev"]
         lidar = None
         if self.cfg.fusion:
@@ -130,9 +127,11 @@ class ADMap(nn.Module):
 
     # -- forwards ----------------------------------------------------------------------
     def forward_deploy(self, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego,
-                       points=None) -> dict[str, torch.Tensor]:
-        """The exported computation: sensors -> decoded map elements of the final branch."""
-        bev = self.bev(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
+                       points=None, plan_inputs=None) -> dict[str, torch.Tensor]:
+        """The exported computation: sensors -> decoded map elements of the final branch
+        (``plan_inputs``: the deploy graph's LSS plan, :mod:`admap.structures.cell_plan`)."""
+        bev = self.bev(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points,
+                       plan_inputs=plan_inputs)
         cls_logits, pts_norm = self.pts_bbox_head.forward_deploy(bev)
         dec = self.pts_bbox_head.coder.decode(cls_logits, pts_norm)
         return dict(scores=dec["scores"], labels=dec["labels"], pts=dec["pts"],
@@ -164,20 +163,20 @@ class ADMap(nn.Module):
     @torch.no_grad()
     def predict(self, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego,
                 points=None) -> dict[str, torch.Tensor]:
-        """Validated eager inference; raises :class:`~admap.deploy.specs.InputError` on bad input."""
+        """Validated eager inference; raises :class:`~admap.structures.specs.InputError` on bad input."""
         validate_inputs(self.cfg, img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
         return self.forward_deploy(img, camera2ego, camera_intrinsics, img_aug_matrix, lidar2ego, points)
 
 
 def build_model(name_or_config: str | ADMapConfig | dict = "nuscenes_fusion", seed: int | None = None,
                 exportable: bool = False) -> ADMap:
-    """Build the model for a preset name, an :class:`ADMapConfig` or a config dict.
+    """Build the model for any config :func:`admap.config.resolve_config` accepts (preset, dict, file).
 
     ``seed`` gives reproducible random weights (architecture checks, export without weights);
     ``exportable`` builds the export formulation of the layers that have two (see
     :class:`ADMap`), which does not change the weights a seed gives.
     """
-    cfg = get_config(name_or_config)
+    cfg = resolve_config(name_or_config)
     if seed is not None:
         with torch.random.fork_rng():
             torch.manual_seed(seed)

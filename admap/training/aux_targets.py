@@ -38,9 +38,23 @@ from torch import Tensor
 from admap.config.constants import MAP_CLASSES
 from admap.training.targets import MapTargets
 
-__all__ = ["BEV_THICKNESS", "PV_THICKNESS", "PV_NUM_SAMPLES", "NUSCENES_PV_Z", "DEFAULT_DBOUND",
-           "num_depth_bins", "bev_pixels", "bev_seg_mask", "resample_line", "project_points",
-           "pv_seg_mask", "depth_map", "depth_bins", "depth_targets", "repeat_targets"]
+__all__ = [
+    "BEV_THICKNESS",
+    "DEFAULT_DBOUND",
+    "NUSCENES_PV_Z",
+    "PV_NUM_SAMPLES",
+    "PV_THICKNESS",
+    "bev_pixels",
+    "bev_seg_mask",
+    "depth_bins",
+    "depth_map",
+    "depth_targets",
+    "num_depth_bins",
+    "project_points",
+    "pv_seg_mask",
+    "repeat_targets",
+    "resample_line",
+]
 
 BEV_THICKNESS = 3
 PV_THICKNESS = 1

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from admap.eval.chamfer_ap import resample_polyline
+from admap.eval.polylines import resample_polyline
 
 CLOSED_TOL = 1e-6
 

@@ -4,8 +4,8 @@
 arithmetic and ``dict(...)`` nesting as the published ADMap files; ``edits`` change the
 model the way users edit copies (backbone depth, layer count, image scale, BEV size, range).
 ``maptrv2_config_text(dataset, centerline)`` renders the four published MapTRv2 configs
-(hustvl/MapTR, branch maptrv2) the same way, and ``admapv2_config_text()`` the ADMap
-nuScenes fusion config with the auxiliary switches on (our ADMapv2 choice; not published).
+(hustvl/MapTR, branch maptrv2) the same way, and ``admapv2_config_text(dataset, modality)``
+an ADMap config with the auxiliary switches on (our ADMapv2 choice; not published).
 """
 from __future__ import annotations
 
@@ -134,7 +134,7 @@ def config_text(dataset: str, modality: str, *, depth: int = 50, num_layers: int
     bev_h, bev_w = bev or (ny // 2, nx // 2)
     pcr = [-20, -35, -20, -35, 20, 35, 20, 35] if nus else [-35, -20, -35, -20, 35, 20, 35, 20]
     lidar = _LIDAR.format(lidar_in=5 if nus else 4, sparse_shape=[nx, ny, 41])
-    test_mode = nus and modality == "camera" or not nus
+    test_mode = (nus and modality == "camera") or not nus
     return _TEMPLATE.format(
         pc_range=pc, lidar_range=lidar_range, bev_h=bev_h, bev_w=bev_w,
         modality="fusion" if modality == "fusion" else "vision",
@@ -370,9 +370,17 @@ ADMAPV2_EDITS = (("use_aux_seg=False", "use_aux_seg=True"),
                  ("use_depth_loss=False", "use_depth_loss=True"))
 
 
-def admapv2_config_text(**edits) -> str:
-    """ADMap nuScenes fusion with aux seg, 150 one-to-many queries (k = 3) and depth loss."""
-    text = config_text("nuscenes", "fusion", **edits)
+# preset name -> (dataset, modality) of the ADMap config each ADMapv2 preset extends
+ADMAPV2 = {
+    "admapv2_nuscenes_fusion": ("nuscenes", "fusion"), "admapv2_nuscenes_camera": ("nuscenes", "camera"),
+    "admapv2_av2_fusion": ("av2", "fusion"), "admapv2_av2_camera": ("av2", "camera"),
+}
+
+
+def admapv2_config_text(dataset: str = "nuscenes", modality: str = "fusion", **edits) -> str:
+    """An ADMap config (nuScenes fusion by default) with aux seg, 150 one-to-many queries
+    (k = 3) and depth loss."""
+    text = config_text(dataset, modality, **edits)
     for old, new in ADMAPV2_EDITS:
         assert old in text, old
         text = text.replace(old, new)

@@ -4,12 +4,10 @@ from pathlib import Path
 
 import pytest
 
-from admap import PRESETS, UnsupportedConfigError, config_from_official, get_config
-from admap.config.presets import ADMapConfig, padded_size
+from admap import PRESETS, ConfigError, UnsupportedConfigError, config_from_official, resolve_config
 from admap.config.official import parse_config_text
-
+from admap.config.presets import ADMapConfig, padded_size
 from tests.config.official_configs import PUBLISHED, config_text
-
 
 _LIDAR_FIELDS = {"lidar_range", "lidar_voxel_size", "lidar_in_channels", "max_points_per_voxel", "max_voxels",
                  "sparse_shape", "sparse_base_channels", "sparse_output_channels", "sparse_encoder_channels",
@@ -31,20 +29,27 @@ def test_official_text_gives_the_preset(preset):
 
 def test_paper_sizes():
     c = PRESETS["nuscenes_fusion"]
-    assert c.image_size == (480, 800) and (c.bev_h, c.bev_w) == (200, 100)
-    assert c.lidar_bev_channels == 256 and c.num_decoders == 3 and c.final_decoder_index == 2
+    assert c.image_size == (480, 800)
+    assert (c.bev_h, c.bev_w) == (200, 100)
+    assert c.lidar_bev_channels == 256
+    assert c.num_decoders == 3
+    assert c.final_decoder_index == 2
     assert PRESETS["nuscenes_camera"].final_decoder_index == 0
     a = PRESETS["av2_fusion"]
-    assert (a.bev_h, a.bev_w) == (100, 200) and a.num_cams == 7 and a.lidar_in_channels == 4
+    assert (a.bev_h, a.bev_w) == (100, 200)
+    assert a.num_cams == 7
+    assert a.lidar_in_channels == 4
     assert padded_size((900, 1600), 0.5) == (480, 800)
 
 
 def test_edited_copies():
     cfg = config_from_official(config_text("nuscenes", "fusion", depth=18, num_layers=2, scale=0.25))
-    assert cfg.resnet_depth == 18 and cfg.num_decoder_layers == 2
+    assert cfg.resnet_depth == 18
+    assert cfg.num_decoder_layers == 2
     assert cfg.image_size == padded_size((900, 1600), 0.25) == (256, 416)
     wide = config_from_official(config_text("nuscenes", "camera", pc_range=[-15.0, -45.0, -10.0, 15.0, 45.0, 10.0]))
-    assert (wide.bev_h, wide.bev_w) == (300, 100) and wide.pc_range[1] == -45.0
+    assert (wide.bev_h, wide.bev_w) == (300, 100)
+    assert wide.pc_range[1] == -45.0
     assert config_from_official(config_text("nuscenes", "fusion", vddl=2.0)).loss_vddl_weight == 2.0
 
 
@@ -62,7 +67,7 @@ def test_config_code_is_never_executed(tmp_path):
     assert cfg.modality == "camera"
 
 
-@pytest.mark.parametrize("old,new,field", [
+@pytest.mark.parametrize(("old", "new", "field"), [
     ("depth=50", "depth=77", "img_backbone.depth"),
     # one-to-many queries and aux seg are supported now (test_maptrv2_configs.py); what
     # stays unsupported about them: a negative query count, aux seg without a head
@@ -86,7 +91,7 @@ def test_unsupported_settings_fail_clearly(old, new, field):
 
 def test_model_built_from_a_function_call_is_reported():
     text = config_text("nuscenes", "camera").replace("num_vec_one2one = 50", "num_vec_one2one = compute()")
-    with pytest.raises(UnsupportedConfigError, match="num_vec_one2one|compute"):
+    with pytest.raises(UnsupportedConfigError, match=r"num_vec_one2one|compute"):
         config_from_official(text)
 
 
@@ -99,8 +104,8 @@ def test_parser_arithmetic():
 def test_config_roundtrip_and_errors(tmp_path):
     for cfg in PRESETS.values():
         assert ADMapConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(KeyError, match="unknown config"):
-        get_config("nuscenes_fusionn")
+    with pytest.raises(ConfigError, match=r"nuscenes_fusionn.*neither a preset"):
+        resolve_config("nuscenes_fusionn")
     with pytest.raises(ValueError, match="unknown config field"):
         ADMapConfig.from_dict({"embed_dim": 3})
     with pytest.raises(ValueError, match="multiple of"):

@@ -4,12 +4,17 @@ import dataclasses
 import pytest
 
 from admap import PRESETS, UnsupportedConfigError, config_from_official
+from admap.config.official import parse_config_text
 from admap.config.presets import MAP_CLASSES_CENTERLINE, ADMapConfig
 from admap.config.translate import DECOUPLED_LAYER, head_kwargs, head_training_settings, lss_kwargs
-from admap.config.official import parse_config_text
-
-from tests.config.official_configs import (PUBLISHED, PUBLISHED_MAPTRV2, admapv2_config_text, config_text,
-                                           maptrv2_config_text)
+from tests.config.official_configs import (
+    ADMAPV2,
+    PUBLISHED,
+    PUBLISHED_MAPTRV2,
+    admapv2_config_text,
+    config_text,
+    maptrv2_config_text,
+)
 
 NEW_FIELDS = ("depthnet_dcn", "aspp_mid_channels", "use_mpn", "decoder_layer", "num_vec_one2many",
               "k_one2many", "lambda_one2many", "code_size", "aux_bev_seg", "aux_pv_seg", "seg_classes",
@@ -30,13 +35,36 @@ def test_maptrv2_text_gives_the_preset(preset):
     assert _diff(cfg, PRESETS[preset]) == {}
 
 
-def test_admapv2_text_gives_the_preset():
-    cfg = config_from_official(admapv2_config_text(), name="admapv2_nuscenes_fusion")
-    assert _diff(cfg, PRESETS["admapv2_nuscenes_fusion"]) == {}
-    # ADMapv2 = the published ADMap fusion model plus the auxiliary training parts
-    base = PRESETS["nuscenes_fusion"]
+@pytest.mark.parametrize("preset", sorted(ADMAPV2))
+def test_admapv2_text_gives_the_preset(preset):
+    dataset, modality = ADMAPV2[preset]
+    cfg = config_from_official(admapv2_config_text(dataset, modality), name=preset)
+    assert _diff(cfg, PRESETS[preset]) == {}
+    # ADMapv2 = a published ADMap model plus the auxiliary training parts, nothing else
+    base = PRESETS[{"nuscenes": "nuscenes_", "av2": "av2_"}[dataset] + modality]
     assert set(_diff(cfg, base)) == {"name", "num_vec_one2many", "k_one2many", "aux_bev_seg",
                                      "aux_pv_seg", "use_depth_loss"}
+
+
+def test_every_admapv2_row_of_the_paper():
+    """nuScenes and Argoverse2, camera-only and camera + lidar; k = 3, 150 one-to-many queries,
+    both segmentation heads and depth supervision on every one; ADMap's 2-D points and MPN."""
+    assert sorted(n for n in PRESETS if n.startswith("admapv2_")) == sorted(ADMAPV2)
+    for name, (dataset, modality) in ADMAPV2.items():
+        cfg = PRESETS[name]
+        assert (cfg.family, cfg.use_mpn, cfg.modality, cfg.code_size) == ("admap", True, modality, 2), name
+        assert (cfg.num_vec, cfg.num_vec_one2many, cfg.k_one2many, cfg.num_vec_total) == (50, 150, 3, 200), name
+        assert cfg.aux_bev_seg, name
+        assert cfg.aux_pv_seg, name
+        assert cfg.seg_classes == 1, name
+        assert cfg.use_depth_loss, name
+        assert cfg.num_cams == (6 if dataset == "nuscenes" else 7), name
+        assert (cfg.bev_h, cfg.bev_w) == ((200, 100) if dataset == "nuscenes" else (100, 200)), name
+        # the published ADMap configs: only nuScenes fusion decodes the compressed map's stack
+        assert cfg.mpn_test_mode == (name != "admapv2_nuscenes_fusion"), name
+        assert cfg.depthnet_dcn, name
+        assert cfg.aspp_mid_channels == -1, name
+        assert cfg.loss_vddl_weight == 1.0, name
 
 
 def test_published_maptrv2_values():
@@ -50,10 +78,13 @@ def test_published_maptrv2_values():
             v2.loss_depth_weight) == (4.0, 1.0, 1.0, 2.0, 3.0)
     assert (v2.num_decoders, v2.final_decoder_index, v2.image_size, v2.bev_h, v2.bev_w) == (1, 0, (480, 800), 200, 100)
     cl = PRESETS["maptrv2_nuscenes_centerline"]
-    assert cl.class_names == MAP_CLASSES_CENTERLINE and cl.num_vec == 70 and cl.num_classes == 4
+    assert cl.class_names == MAP_CLASSES_CENTERLINE
+    assert cl.num_vec == 70
+    assert cl.num_classes == 4
     a3 = PRESETS["maptrv2_av2_3d"]
     assert (a3.code_size, a3.num_cams, a3.bev_h, a3.bev_w, a3.use_depth_loss) == (3, 7, 100, 200, False)
-    assert a3.pc_range == (-30.0, -15.0, -5.0, 30.0, 15.0, 3.0) and a3.lss_voxel_size == (0.15, 0.15, 8.0)
+    assert a3.pc_range == (-30.0, -15.0, -5.0, 30.0, 15.0, 3.0)
+    assert a3.lss_voxel_size == (0.15, 0.15, 8.0)
     assert PRESETS["maptrv2_av2_3d_centerline"].num_classes == 4
 
 
@@ -64,7 +95,9 @@ def test_defaults_keep_the_admap_presets():
                  "tiny_camera", "demo_fusion"):
         cfg = PRESETS[name]
         assert {f: getattr(cfg, f) for f in NEW_FIELDS} == {f: getattr(defaults, f) for f in NEW_FIELDS}, name
-        assert cfg.family == "admap" and cfg.num_vec_total == cfg.num_vec and not cfg.aux_seg
+        assert cfg.family == "admap"
+        assert cfg.num_vec_total == cfg.num_vec
+        assert not cfg.aux_seg
     for preset, args in PUBLISHED.items():
         assert _diff(config_from_official(config_text(*args), name=preset), PRESETS[preset]) == {}
 
@@ -72,11 +105,18 @@ def test_defaults_keep_the_admap_presets():
 def test_tiny_presets_have_every_auxiliary_part():
     for name, family in (("tiny_maptrv2", "maptrv2"), ("tiny_admapv2", "admap")):
         cfg = PRESETS[name]
-        assert cfg.family == family and cfg.embed_dims == 32 and cfg.resnet_depth == 18
-        assert cfg.num_vec_one2many > 0 and cfg.k_one2many > 0
-        assert cfg.aux_bev_seg and cfg.aux_pv_seg and cfg.use_depth_loss
-    assert PRESETS["tiny_maptrv2"].modality == "camera" and not PRESETS["tiny_maptrv2"].depthnet_dcn
-    assert PRESETS["tiny_admapv2"].modality == "fusion" and PRESETS["tiny_admapv2"].use_mpn
+        assert cfg.family == family
+        assert cfg.embed_dims == 32
+        assert cfg.resnet_depth == 18
+        assert cfg.num_vec_one2many > 0
+        assert cfg.k_one2many > 0
+        assert cfg.aux_bev_seg
+        assert cfg.aux_pv_seg
+        assert cfg.use_depth_loss
+    assert PRESETS["tiny_maptrv2"].modality == "camera"
+    assert not PRESETS["tiny_maptrv2"].depthnet_dcn
+    assert PRESETS["tiny_admapv2"].modality == "fusion"
+    assert PRESETS["tiny_admapv2"].use_mpn
 
 
 def test_old_config_dicts_still_load():
@@ -88,7 +128,7 @@ def test_old_config_dicts_still_load():
         assert ADMapConfig.from_dict(cfg.to_dict()) == cfg
 
 
-@pytest.mark.parametrize("changes,match", [
+@pytest.mark.parametrize(("changes", "match"), [
     (dict(decoder_layer="detr"), "decoder_layer"),
     (dict(decoder_layer="decoupled"), "use_mpn=False"),
     (dict(num_vec_one2many=20), "k_one2many"),
@@ -119,7 +159,9 @@ def test_maptrv2_reader_details():
     env = parse_config_text(text)
     head = env["model"]["pts_bbox_head"]
     hk = head_kwargs(head)
-    assert hk["layer_type"] == DECOUPLED_LAYER and hk["neck"] is None and hk["num_decoders"] == 1
+    assert hk["layer_type"] == DECOUPLED_LAYER
+    assert hk["neck"] is None
+    assert hk["num_decoders"] == 1
     assert (hk["num_vec"], hk["num_vec_one2many"], hk["code_size"]) == (50, 300, 2)
     assert (hk["aux_bev_seg"], hk["aux_pv_seg"], hk["seg_classes"]) == (True, True, 1)
     assert head_training_settings(head)["k_one2many"] == 6
@@ -130,7 +172,8 @@ def test_maptrv2_reader_details():
     assert not config_from_official(no_depth).use_depth_loss
     # aux heads one at a time; off altogether
     only_bev = config_from_official(text.replace("    pv_seg=True,", "    pv_seg=False,"))
-    assert only_bev.aux_bev_seg and not only_bev.aux_pv_seg
+    assert only_bev.aux_bev_seg
+    assert not only_bev.aux_pv_seg
     off = config_from_official(text.replace("use_aux_seg=True", "use_aux_seg=False"))
     assert not off.aux_seg
     a3 = parse_config_text(maptrv2_config_text("av2"))["model"]["pts_bbox_head"]
@@ -146,10 +189,12 @@ def test_admap_reader_with_aux_switches():
     no_neck = config_text("nuscenes", "camera").replace("use_fast_perception_neck = True",
                                                        "use_fast_perception_neck = False")
     cfg = config_from_official(no_neck)
-    assert not cfg.use_mpn and cfg.decoder_layer == "admap" and cfg.num_decoders == 1
+    assert not cfg.use_mpn
+    assert cfg.decoder_layer == "admap"
+    assert cfg.num_decoders == 1
 
 
-@pytest.mark.parametrize("text,old,new,match", [
+@pytest.mark.parametrize(("text", "old", "new", "match"), [
     ("v2", "type='MapTRv2Head'", "type='MapTRHead'", "pts_bbox_head.type"),
     ("v2", "type='MapTRv2',", "type='MapTRv3',", "model.type"),
     ("av2", "pred_z_flag=True,\n    gt_z_flag=True", "pred_z_flag=True,\n    gt_z_flag=False", "z_cfg"),
@@ -162,7 +207,7 @@ def test_admap_reader_with_aux_switches():
      "num_instance"),
     ("admapv2", "k_one2many=3", "k_one2many=0", "k_one2many"),
 ])
-def test_unsupported_v2_settings_fail_clearly(text, old, new, match):
+def test_unsupported_maptrv2_settings_fail_clearly(text, old, new, match):
     src = {"v2": maptrv2_config_text("nuscenes"), "av2": maptrv2_config_text("av2"),
            "admapv2": admapv2_config_text()}[text]
     assert old in src

@@ -5,8 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from admap.data.frame import (CAMERA_NAMES, FrameError, MapElement, SensorFrame, decode_frame, encode_frame,
-                              rigid_inverse)
+from admap.data.frame import (
+    CAMERA_NAMES,
+    FrameError,
+    MapElement,
+    SensorFrame,
+    decode_frame,
+    encode_frame,
+    rigid_inverse,
+)
 
 
 def yaw_pose(yaw_deg, t):
@@ -45,7 +52,8 @@ def test_png_round_trip_is_exact(tmp_path):
         assert np.array_equal(g.intrinsics[n], f.intrinsics[n])
         assert np.array_equal(g.camera2ego[n], f.camera2ego[n])
     assert np.array_equal(g.lidar2ego, f.lidar2ego)
-    assert g.points.dtype == np.float32 and np.array_equal(g.points, f.points)
+    assert g.points.dtype == np.float32
+    assert np.array_equal(g.points, f.points)
     assert g.frame_id == "tiny"
     assert [e.cls for e in g.gt] == ["divider", "ped_crossing"]
     assert np.allclose(g.gt[0].points, f.gt[0].points)
@@ -75,7 +83,8 @@ def test_jpeg_round_trip_is_close(tmp_path):
 def test_no_gt_and_frame_id_from_directory(tmp_path):
     small_frame(with_gt=False).save(tmp_path / "scene_7")
     g = SensorFrame.load(tmp_path / "scene_7")
-    assert g.gt is None and g.frame_id == "scene_7"
+    assert g.gt is None
+    assert g.frame_id == "scene_7"
 
 
 def test_bytes_round_trip_and_subset_of_cameras():
@@ -144,7 +153,7 @@ def _mutate(frame, what):
     return frame
 
 
-@pytest.mark.parametrize("what, field, words", [
+@pytest.mark.parametrize(("what", "field", "words"), [
     ("intrinsics_shape", "cameras.CAM_FRONT.intrinsics", "3x3"),
     ("intrinsics_nan", "cameras.CAM_FRONT.intrinsics", "NaN"),
     ("intrinsics_singular", "cameras.CAM_FRONT.intrinsics", "invertible"),
@@ -173,7 +182,7 @@ def _files():
     return encode_frame(small_frame(), image_format="png")
 
 
-@pytest.mark.parametrize("edit, field, words", [
+@pytest.mark.parametrize(("edit", "field", "words"), [
     (lambda f: f.pop("calibration.json"), "calibration.json", "missing"),
     (lambda f: f.update({"calibration.json": b"{nope"}), "calibration.json", "JSON"),
     (lambda f: f.update({"calibration.json": b'{"cameras": {}}'}), "calibration.json", "lidar2ego"),
@@ -186,7 +195,8 @@ def test_decode_errors(edit, field, words):
     edit(files)
     with pytest.raises(FrameError) as err:
         decode_frame(files)
-    assert err.value.field == field and words in str(err.value)
+    assert err.value.field == field
+    assert words in str(err.value)
 
 
 def test_load_rejects_non_directory(tmp_path):
@@ -195,9 +205,10 @@ def test_load_rejects_non_directory(tmp_path):
 
 
 def test_constants_agree_with_model_config():
-    from admap.config import presets as config
     from admap import data
+    from admap.config import presets as config
     from admap.data.preprocess import IMAGENET_MEAN, IMAGENET_STD
     assert data.CAMERA_NAMES == config.NUSCENES_CAMERAS
     assert data.MAP_CLASSES == config.MAP_CLASSES
-    assert IMAGENET_MEAN == config.IMAGENET_MEAN and IMAGENET_STD == config.IMAGENET_STD
+    assert IMAGENET_MEAN == config.IMAGENET_MEAN
+    assert IMAGENET_STD == config.IMAGENET_STD

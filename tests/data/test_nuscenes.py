@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from admap.data.frame import FrameError
-from admap.data.nuscenes import (NuScenesDataset, multi_sweep_points, official_lidar2img, quaternion_matrix,
-                                 remove_close)
+from admap.data.nuscenes import NuScenesDataset, multi_sweep_points, official_lidar2img, quaternion_matrix, remove_close
 from admap.data.safe_pickle import UnsafePickleError
 from tests.data.tiny_datasets import matrix_quaternion, shared_nuscenes, write_bin, write_pickle
 
@@ -47,7 +46,8 @@ def test_sweeps_land_where_r_p_plus_t_says(tmp_path):
     pts2 = np.array([[3.0, 4.0, 0.0, 5.0, 0.0]], np.float32)
     key, info = _sample(tmp_path, [(pts, r, t, 50_000), (pts2, r2, [0.0, 0.0, 0.0], 100_250)])
     out = multi_sweep_points(info, tmp_path, "infos[0]")
-    assert out.dtype == np.float32 and out.shape == (2 + 3 + 1, 5)
+    assert out.dtype == np.float32
+    assert out.shape == (2 + 3 + 1, 5)
     np.testing.assert_array_equal(out[:2, :4], key[:, :4])
     np.testing.assert_array_equal(out[:2, 4], [0.0, 0.0])
     kept = pts[[0, 2, 3]].astype(np.float64)
@@ -115,7 +115,8 @@ def test_frames_are_the_synthetic_frames(tiny):
     assert ds.tokens == [f.frame_id for f in tiny.frames]   # sorted by timestamp (the pickle is reversed)
     for want in tiny.frames:
         got = ds.frame(want.frame_id)
-        assert got.frame_id == want.frame_id and got.gt is None
+        assert got.frame_id == want.frame_id
+        assert got.gt is None
         assert tuple(got.images) == tuple(want.images)
         for cam in want.images:
             np.testing.assert_array_equal(got.images[cam], want.images[cam])
@@ -124,7 +125,8 @@ def test_frames_are_the_synthetic_frames(tiny):
         np.testing.assert_allclose(got.lidar2ego, want.lidar2ego, atol=1e-12)
         np.testing.assert_array_equal(got.points, want.points)
         lags = np.unique(got.points[:, 4])
-        assert len(lags) == 10 and lags[0] == 0
+        assert len(lags) == 10
+        assert lags[0] == 0
         np.testing.assert_allclose(lags, 0.05 * np.arange(10), atol=1e-6)
     assert ds.frame(1, with_points=False).points.shape == (0, 5)
 
@@ -173,7 +175,7 @@ def test_errors_name_the_field(tiny, tmp_path):
         ds.frame(0)
     with pytest.raises(FrameError, match="token 'nope' is not in"):
         ds.frame("nope")
-    with pytest.raises(FrameError, match="outside 0..1"):
+    with pytest.raises(FrameError, match=r"outside 0\.\.1"):
         ds.frame(5)
     with pytest.raises(FrameError, match="not a directory"):
         NuScenesDataset(tmp_path / "no_root", tiny.info)
@@ -203,7 +205,7 @@ def test_client_posts_a_dataset_sample(tiny):
 
     want = tiny.frames[1]
     parts = client.dataset_parts("nuscenes", tiny.root, tiny.info, sample=want.frame_id)
-    assert [p[0] for p in parts] == list(NUSCENES_CAMERAS) + ["calibration", "points"]
+    assert [p[0] for p in parts] == [*NUSCENES_CAMERAS, "calibration", "points"]
     back = decode_frame({fname: data for _, fname, _, data in parts})
     np.testing.assert_array_equal(back.points, want.points)
     np.testing.assert_array_equal(back.images["CAM_BACK"], want.images["CAM_BACK"])   # PNG: lossless
@@ -235,9 +237,119 @@ def test_client_posts_a_dataset_sample(tiny):
         assert client.main(["--nuscenes", str(tiny.root), "--info", str(tiny.info), "--index", "0", "--url", url,
                             "--no-points"]) == 0
         assert seen["path"] == "/predict"
-        assert b'name="CAM_FRONT"; filename="CAM_FRONT.png"' in seen["body"] and b'name="points"' not in seen["body"]
+        assert b'name="CAM_FRONT"; filename="CAM_FRONT.png"' in seen["body"]
+        assert b'name="points"' not in seen["body"]
         assert client.main(["--nuscenes", str(tiny.root), "--info", str(tiny.info), "--sample", "nope",
                             "--url", url]) == 2
     finally:
         server.shutdown()
         server.server_close()
+
+
+# ----------------------------------------------------------------------------- info-file spellings
+
+def test_admap_info_files_read_like_maptr_ones(tiny, tmp_path):
+    """ADMap's dataset reads camera_intrinsics / location / annotation; MapTR's converter writes
+    cam_intrinsic / map_location. Both kinds of pickle give the same frames."""
+    from tests.data.tiny_datasets import synthetic_frames, write_nuscenes
+
+    admap = write_nuscenes(tmp_path / "admap", list(synthetic_frames()), variant="admap")
+    first = min(pickle.loads(admap.info.read_bytes())["infos"], key=lambda e: e["timestamp"])
+    assert "camera_intrinsics" in first["cams"]["CAM_FRONT"]
+    assert "cam_intrinsic" not in first["cams"]["CAM_FRONT"]
+    assert "location" in first
+    assert "map_location" not in first
+    a, m = NuScenesDataset(admap.root, admap.info), NuScenesDataset(tiny.root, tiny.info)
+    assert a.info_variant(0) == {"intrinsics": "camera_intrinsics", "location": "location", "annotation": "annotation"}
+    assert m.info_variant(0) == {"intrinsics": "cam_intrinsic", "location": "map_location", "annotation": None}
+    for k in range(len(m)):
+        fa, fm = a.frame(k), m.frame(k)
+        np.testing.assert_array_equal(fa.points, fm.points)
+        for cam in fm.images:
+            np.testing.assert_array_equal(fa.intrinsics[cam], fm.intrinsics[cam])
+            np.testing.assert_array_equal(fa.images[cam], fm.images[cam])
+    assert a.fields_read == {"intrinsics": {"camera_intrinsics"}}
+    assert m.fields_read == {"intrinsics": {"cam_intrinsic"}}
+    assert a.location(0) == m.location(1) == "singapore-onenorth"
+    assert a.fields_read["location"] == {"location"}
+    assert m.fields_read["location"] == {"map_location"}
+    ann = a.annotation(0)
+    gt = admap.frames[0].gt
+    assert sum(len(v) for v in ann.values()) == len(gt)
+    np.testing.assert_array_equal(ann[gt[0].cls][0], gt[0].points)
+    with pytest.raises(FrameError, match=r"infos\[0\]\.annotation: missing from the info file"):
+        m.annotation(0)
+    np.testing.assert_allclose(official_lidar2img(a.infos[0]["cams"]["CAM_BACK"]),
+                               official_lidar2img(m.infos[0]["cams"]["CAM_BACK"]), atol=1e-12)
+
+
+def test_a_camera_without_intrinsics_names_both_spellings(tiny, tmp_path):
+    data = pickle.loads(tiny.info.read_bytes())
+    for info in data["infos"]:
+        del info["cams"]["CAM_BACK"]["cam_intrinsic"]
+    ds = NuScenesDataset(tiny.root, write_pickle(tmp_path / "no_k.pkl", data))
+    with pytest.raises(FrameError, match=r"infos\[0\]\.cams\.CAM_BACK\.cam_intrinsic: missing from the info file "
+                                         r"\(looked for 'cam_intrinsic' / 'camera_intrinsics'\)"):
+        ds.frame(0, with_points=False)
+
+
+# ----------------------------------------------------------------------------- sweep choice
+
+def _twelve_sweeps(tmp_path):
+    sweeps = [(np.array([[5.0 + k, 5.0, 0.0, 1.0, 0.0]], np.float32), np.eye(3), [0.0, 0.0, 0.0],
+               50_000 * (k + 1)) for k in range(12)]
+    _, info = _sample(tmp_path, sweeps)
+    return info
+
+
+def test_sweep_choice_first_is_test_mode_and_random_is_the_official_draw(tmp_path):
+    info = _twelve_sweeps(tmp_path)
+    first = multi_sweep_points(info, tmp_path, "i")
+    np.testing.assert_array_equal(first[2:, 0], 5.0 + np.arange(9))
+    drawn = multi_sweep_points(info, tmp_path, "i", rng=np.random.RandomState(1000))
+    order = np.random.RandomState(1000).choice(12, 9, replace=False)
+    np.testing.assert_array_equal(drawn[2:, 0], 5.0 + order)      # in the order drawn, as the loader appends
+    assert sorted(order.tolist()) != list(range(9))
+    np.random.seed(7)
+    unseeded = multi_sweep_points(info, tmp_path, "i", rng=np.random)
+    np.testing.assert_array_equal(unseeded[2:, 0], 5.0 + np.random.RandomState(7).choice(12, 9, replace=False))
+
+
+def test_dataset_sweep_seed_is_per_sample(tiny, tmp_path):
+    data = pickle.loads(tiny.info.read_bytes())
+    for info in data["infos"]:
+        info["sweeps"] = info["sweeps"] + info["sweeps"][:3]       # 12 sweeps: a choice to make
+    path = write_pickle(tmp_path / "more_sweeps.pkl", data)
+    first = NuScenesDataset(tiny.root, path)
+    seeded = NuScenesDataset(tiny.root, path, sweep_choice="random", sweep_seed=1000)
+    again = NuScenesDataset(tiny.root, path, sweep_choice="random", sweep_seed=1000)
+    for k in range(len(first)):
+        a, b = seeded.points(k, range_filter=False), again.points(k, range_filter=False)
+        np.testing.assert_array_equal(a, b)
+        lags = [np.float32(v) for v in dict.fromkeys(a[:, 4].tolist())][1:]
+        sweeps = seeded.infos[k]["sweeps"]
+        ts = seeded.infos[k]["timestamp"]
+        want = [np.float32(ts / 1e6 - sweeps[i]["timestamp"] / 1e6)
+                for i in np.random.RandomState(1000 + k).choice(12, 9, replace=False)]
+        assert [float(v) for v in dict.fromkeys(want)] == [float(v) for v in lags]
+    assert not np.array_equal(first.points(0, range_filter=False), seeded.points(0, range_filter=False))
+    with pytest.raises(FrameError, match=r"sweep_choice: expected one of \['first', 'random'\], got 'all'"):
+        NuScenesDataset(tiny.root, path, sweep_choice="all")
+    with pytest.raises(FrameError, match="sweep_seed: expected a non-negative integer or None"):
+        NuScenesDataset(tiny.root, path, sweep_choice="random", sweep_seed=-1)
+
+
+def test_client_posts_the_official_random_sweep_draw(tiny, tmp_path):
+    """``python -m serve.client --sweep-choice random --sweep-seed S`` posts the reader's seeded draw."""
+    from admap.data.frame import decode_frame
+    from serve import client
+
+    data = pickle.loads(tiny.info.read_bytes())
+    for info in data["infos"]:
+        info["sweeps"] = info["sweeps"] + info["sweeps"][:3]
+    path = write_pickle(tmp_path / "more_sweeps.pkl", data)
+    want = NuScenesDataset(tiny.root, path, sweep_choice="random", sweep_seed=5).frame(0).points
+    parts = client.dataset_parts("nuscenes", tiny.root, path, index=0, sweep_choice="random", sweep_seed=5)
+    np.testing.assert_array_equal(decode_frame({f: d for _, f, _, d in parts}).points, want)
+    first = client.dataset_parts("nuscenes", tiny.root, path, index=0)
+    assert not np.array_equal(decode_frame({f: d for _, f, _, d in first}).points, want)

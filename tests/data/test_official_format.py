@@ -31,9 +31,11 @@ def test_reads_the_official_gt_layout(tmp_path):
     path = tmp_path / "nuscenes_map_anns_val.json"
     path.write_text(json.dumps(OFFICIAL_GT))
     gt = of.read_gt(path, CLASSES)
-    assert list(gt) == ["tok_a", "tok_b"] and gt["tok_b"] == []
+    assert list(gt) == ["tok_a", "tok_b"]
+    assert gt["tok_b"] == []
     a = gt["tok_a"]
-    assert [e.cls for e in a] == ["divider", "ped_crossing"] and a[0].score is None
+    assert [e.cls for e in a] == ["divider", "ped_crossing"]
+    assert a[0].score is None
     np.testing.assert_array_equal(a[1].points[-1], [-3.0, 5.0])
 
 
@@ -42,7 +44,8 @@ def test_reads_official_results_and_drops_one_point_predictions(tmp_path):
     path.write_text(json.dumps(OFFICIAL_RESULTS))
     res = of.read_results(path, CLASSES)
     assert list(res) == ["tok_a", "tok_b"]
-    assert len(res["tok_a"]) == 1 and res["tok_a"][0].score == pytest.approx(0.9)
+    assert len(res["tok_a"]) == 1
+    assert res["tok_a"][0].score == pytest.approx(0.9)
 
 
 def test_round_trips_both_ways(tmp_path):
@@ -70,7 +73,7 @@ def test_results_keyed_by_token_are_read():
     assert [e.cls for e in of.results_from_official(obj, CLASSES)["tok"]] == ["divider"]
 
 
-@pytest.mark.parametrize("mutate, field", [
+@pytest.mark.parametrize(("mutate", "field"), [
     (lambda o: o.pop("GTs"), "GTs"),
     (lambda o: o["GTs"][0]["vectors"][0].update(type=1), "vectors[0].cls_name"),
     (lambda o: o["GTs"][0]["vectors"][0].update(type=7), "vectors[0].type"),
@@ -95,5 +98,5 @@ def test_bad_results_name_the_field(tmp_path):
     with pytest.raises(FrameError, match="a prediction needs a score"):
         of.results_to_official({"t": [MapElement("divider", np.zeros((2, 2)))]}, CLASSES)
     (tmp_path / "broken.json").write_text("{")
-    with pytest.raises(FrameError, match="broken.json: the results file is not valid JSON"):
+    with pytest.raises(FrameError, match=r"broken\.json: the results file is not valid JSON"):
         of.read_results(tmp_path / "broken.json")

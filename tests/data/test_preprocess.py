@@ -74,7 +74,8 @@ def test_explicit_padded_size_and_scale(frame):
 
 def test_resize_matrix():
     m = resize_matrix(0.25)
-    assert m.dtype == np.float32 and np.array_equal(np.diag(m), [0.25, 0.25, 1, 1])
+    assert m.dtype == np.float32
+    assert np.array_equal(np.diag(m), [0.25, 0.25, 1, 1])
 
 
 @pytest.mark.parametrize("camera", ["CAM_FRONT", "CAM_BACK_LEFT"])
@@ -88,18 +89,22 @@ def test_projected_point_lands_on_the_same_content(camera):
     lidar_pt = np.linalg.inv(f.lidar2ego) @ np.append(ego, 1.0)
     raw = f.lidar2image(camera) @ lidar_pt
     u, v = raw[:2] / raw[2]
-    assert 50 < u < 1550 and 50 < v < 850
+    assert 50 < u < 1550
+    assert 50 < v < 850
     img = np.zeros((900, 1600, 3), np.uint8)
     cv2.circle(img, (int(round(u * 16)), int(round(v * 16))), 12 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4)
     f.images[camera] = img
     r = preprocess(f)
     net = lidar2img(r)[0, ci] @ lidar_pt
     nu, nv = net[:2] / net[2]
-    assert abs(nu - 0.5 * u) < 1e-3 and abs(nv - 0.5 * v) < 1e-3
+    assert abs(nu - 0.5 * u) < 1e-3
+    assert abs(nv - 0.5 * v) < 1e-3
     plane = r["img"][0, ci, 0, :450, :800]
     w = plane - plane.min()
     ys, xs = np.mgrid[: w.shape[0], : w.shape[1]]
     cu, cv = (w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()
     # pixel-centre convention of a 2x bilinear resize: net = (raw + 0.5) / 2 - 0.5
-    assert abs(cu - ((u + 0.5) / 2 - 0.5)) < 0.1 and abs(cv - ((v + 0.5) / 2 - 0.5)) < 0.1
-    assert abs(cu - nu) < 0.5 and abs(cv - nv) < 0.5
+    assert abs(cu - ((u + 0.5) / 2 - 0.5)) < 0.1
+    assert abs(cv - ((v + 0.5) / 2 - 0.5)) < 0.1
+    assert abs(cu - nu) < 0.5
+    assert abs(cv - nv) < 0.5

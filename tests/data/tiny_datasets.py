@@ -13,8 +13,10 @@ Argoverse 2: ``<split>/<log>/sensors/cameras/<ring>/<ts>.jpg``, and when pyarrow
 JSON.
 
 Each writer also returns the frames as the official loaders will read them (images decoded
-from the JPEGs, sweep points the loader removes left out), so a test can compare a reader
-with the synthetic frames it came from.
+from the JPEGs, sweep points the loader removes left out, then the official range filter:
+``lo < p < hi`` on x, y, z), so a test can compare a reader with the synthetic frames it came
+from. ``variant="admap"`` writes the spellings of ADMap's dataset class instead of MapTR's
+converter (``camera_intrinsics`` / ``location`` / ``annotation``; AV2: ``cam_intrinsics``).
 """
 from __future__ import annotations
 
@@ -36,6 +38,8 @@ SWEEP_US = 50_000
 SAMPLE_US = 500_000
 T0_US = 1_533_151_603_547_590
 JPEG_QUALITY = 90
+NUSCENES_RANGE = (-15.0, -30.0, -5.0, 15.0, 30.0, 3.0)
+AV2_RANGE = (-30.0, -15.0, -5.0, 30.0, 15.0, 3.0)
 
 
 @dataclass
@@ -91,11 +95,18 @@ def write_pickle(path: Path, obj) -> Path:
     return path
 
 
+def in_range(points: np.ndarray, pc_range) -> np.ndarray:
+    """The points strictly inside ``pc_range`` (mmdet3d ``in_range_3d``), order kept."""
+    xyz = points[:, :3].astype(np.float32)
+    lo, hi = np.float32(pc_range[:3]), np.float32(pc_range[3:])
+    return points[np.all((xyz > lo) & (xyz < hi), axis=1)]
+
+
 def close_mask(points: np.ndarray, radius: float = 1.0) -> np.ndarray:
     return (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
 
 
-def nuscenes_sample(root: Path, frame: SensorFrame, index: int) -> tuple[dict, SensorFrame]:
+def nuscenes_sample(root: Path, frame: SensorFrame, index: int, variant: str = "maptr") -> tuple[dict, SensorFrame]:
     """Write one synthetic frame's files; (info dict, frame as the loader reads it)."""
     token = f"{index:032x}"
     ts = T0_US + index * SAMPLE_US
@@ -111,7 +122,8 @@ def nuscenes_sample(root: Path, frame: SensorFrame, index: int) -> tuple[dict, S
             "sensor2ego_translation": c2e[:3, 3].tolist(), "sensor2ego_rotation": matrix_quaternion(c2e[:3, :3]),
             "ego2global_translation": [0.0, 0.0, 0.0], "ego2global_rotation": [1.0, 0.0, 0.0, 0.0],
             "timestamp": ts, "sensor2lidar_rotation": s2l[:3, :3], "sensor2lidar_translation": s2l[:3, 3],
-            "cam_intrinsic": np.asarray(frame.intrinsics[name], dtype=np.float64),
+            ("camera_intrinsics" if variant == "admap" else "cam_intrinsic"):
+                np.asarray(frame.intrinsics[name], dtype=np.float64),
         }
     pts = np.asarray(frame.points, dtype=np.float32)
     lags = np.unique(pts[:, 4])
@@ -147,21 +159,32 @@ def nuscenes_sample(root: Path, frame: SensorFrame, index: int) -> tuple[dict, S
         "frame_idx": index, "sweeps": sweeps, "cams": cams, "scene_token": "scene-tiny",
         "lidar2ego_translation": lidar2ego[:3, 3].tolist(), "lidar2ego_rotation": matrix_quaternion(lidar2ego[:3, :3]),
         "ego2global_translation": [600.0 + index, 1600.0, 0.0], "ego2global_rotation": [1.0, 0.0, 0.0, 0.0],
-        "timestamp": ts, "map_location": "singapore-onenorth",
+        "timestamp": ts, ("location" if variant == "admap" else "map_location"): "singapore-onenorth",
         "gt_boxes": np.zeros((0, 7)), "gt_names": np.array([], dtype="<U1"), "gt_velocity": np.zeros((0, 2)),
         "num_lidar_pts": np.zeros(0, dtype=np.int64), "num_radar_pts": np.zeros(0, dtype=np.int64),
         "valid_flag": np.zeros(0, dtype=bool),
     }
+    if variant == "admap":
+        info["annotation"] = _annotation(frame)
     read = SensorFrame(images=images, intrinsics=dict(frame.intrinsics), camera2ego=dict(frame.camera2ego),
-                       lidar2ego=frame.lidar2ego, points=np.concatenate(expected), gt=frame.gt, frame_id=token)
+                       lidar2ego=frame.lidar2ego, points=in_range(np.concatenate(expected), NUSCENES_RANGE),
+                       gt=frame.gt, frame_id=token)
     return info, read
 
 
-def write_nuscenes(root: Path, frames: list[SensorFrame]) -> TinyDataset:
+def _annotation(frame: SensorFrame) -> dict[str, list[np.ndarray]]:
+    """The frame's GT as the converters' ``annotation``: ``{class name: [polyline arrays]}``."""
+    out: dict[str, list[np.ndarray]] = {"divider": [], "ped_crossing": [], "boundary": []}
+    for el in frame.gt or []:
+        out.setdefault(el.cls, []).append(np.asarray(el.points, dtype=np.float64))
+    return out
+
+
+def write_nuscenes(root: Path, frames: list[SensorFrame], variant: str = "maptr") -> TinyDataset:
     root.mkdir(parents=True, exist_ok=True)
     infos, read = [], []
     for i, frame in enumerate(frames):
-        info, fr = nuscenes_sample(root, frame, i)
+        info, fr = nuscenes_sample(root, frame, i, variant)
         infos.append(info)
         read.append(fr)
     info_path = write_pickle(root / "nuscenes_map_infos_temporal_val.pkl",
@@ -170,10 +193,10 @@ def write_nuscenes(root: Path, frames: list[SensorFrame]) -> TinyDataset:
     return TinyDataset(root, info_path, gt_path, read, infos)
 
 
-def write_av2(root: Path, frames: list[SensorFrame], split: str = "val") -> TinyDataset:
+def write_av2(root: Path, frames: list[SensorFrame], split: str = "val", variant: str = "maptr") -> TinyDataset:
     """Seven ring cameras from the six synthetic ones (``ring_side_left`` repeats ``CAM_BACK_LEFT``;
     ``ring_front_center`` cropped to 900 x 700 so the padding shows)."""
-    source = list(NUSCENES_CAMERAS) + ["CAM_BACK_LEFT"]
+    source = [*NUSCENES_CAMERAS, "CAM_BACK_LEFT"]
     samples, read = [], []
     for i, frame in enumerate(frames):
         log = f"00000000-0000-0000-0000-{i:012d}"
@@ -189,7 +212,8 @@ def write_av2(root: Path, frames: list[SensorFrame], split: str = "val") -> Tiny
             intr[ring] = np.asarray(frame.intrinsics[src], dtype=np.float64)
             cam2lidar = rigid_inverse(frame.lidar2ego) @ frame.camera2ego[src]
             c2e[ring] = cam2lidar
-            cams[ring] = {"img_fpath": str(path), "intrinsics": intr[ring], "extrinsics": rigid_inverse(cam2lidar),
+            k_key = "cam_intrinsics" if variant == "admap" else "intrinsics"
+            cams[ring] = {"img_fpath": str(path), k_key: intr[ring], "extrinsics": rigid_inverse(cam2lidar),
                           "e2g_translation": np.zeros(3), "e2g_rotation": np.eye(3)}
         lidar = base / "lidar" / f"{ts}.feather"
         pts = np.asarray(frame.points, dtype=np.float32)
@@ -212,9 +236,9 @@ def write_av2(root: Path, frames: list[SensorFrame], split: str = "val") -> Tiny
         token = f"{log}_{ts}"
         samples.append({"e2g_translation": np.array([10.0 * i, 0.0, 0.0]), "e2g_rotation": np.eye(3), "cams": cams,
                         "lidar_path": str(lidar), "timestamp": str(ts), "log_id": log, "token": token,
-                        "sample_idx": i, "annotation": {"divider": [], "ped_crossing": [], "boundary": []}})
+                        "sample_idx": i, "annotation": _annotation(frame)})
         read.append(SensorFrame(images=images, intrinsics=intr, camera2ego=c2e, lidar2ego=np.eye(4),
-                                points=expected, gt=frame.gt, frame_id=token))
+                                points=in_range(expected, AV2_RANGE), gt=frame.gt, frame_id=token))
     info_path = write_pickle(root / f"av2_map_infos_{split}.pkl", {"samples": samples[::-1]})
     gt_path = write_gt(root / f"av2_gt_map_anns_{split}.json", {f.frame_id: f.gt for f in read})
     return TinyDataset(root, info_path, gt_path, read, samples)

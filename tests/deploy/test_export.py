@@ -13,9 +13,10 @@ import torch
 
 from admap import build_model
 from admap.deploy.export import ExportError, check_parity
-from admap.deploy.runtime import EagerBackend, ModelDir, OrtBackend, TorchScriptBackend
+from admap.deploy.runtime import ModelDir, OrtBackend, geometry_planner
 from admap.deploy.sample_inputs import lidar_points, sample_inputs
 from admap.deploy.strip import DeployModule, strip_for_deploy
+from admap.deploy.torch_runtime import EagerBackend, TorchScriptBackend
 from admap.deploy.triton import check_triton_entry, model_config_pb2
 from tests import REPO
 
@@ -62,29 +63,43 @@ def test_fusion_graph_and_manifest(fusion_dir):
     m = _manifest(fusion_dir)
     graph = onnx.load(str(fusion_dir / m["onnx"]["file"]))
     names = [i.name for i in graph.graph.input]
-    assert names == ["img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points"]
-    pts_dims = graph.graph.input[-1].type.tensor_type.shape.dim
-    assert pts_dims[0].dim_param and not pts_dims[0].HasField("dim_value")
+    assert names == ["img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points",
+                     "lss_pair_entry", "lss_cell_pairs", "lss_cell_slot"]
+    pts_dims = graph.graph.input[5].type.tensor_type.shape.dim
+    assert pts_dims[0].dim_param
+    assert not pts_dims[0].HasField("dim_value")
     assert [o.name for o in graph.graph.output] == ["scores", "labels", "pts", "cls_logits", "pts_norm"]
     ops = {n.op_type for n in graph.graph.node}
     assert {n.domain for n in graph.graph.node} <= {"", "ai.onnx"}
     assert "Inverse" not in ops
-    # LSS sum pooling: ScatterElements(add), summed in order; ORT's parallel ScatterND(add)
-    # lost updates to shared cells, so no additive ScatterND may be left in the graph
+    # LSS sum pooling: gathers and matmuls over the plan, no additive scatter (ORT runs
+    # ScatterND(add) in parallel and loses updates, ScatterElements(add) one update at a time)
     reductions = {(n.op_type, a.s.decode()) for n in graph.graph.node for a in n.attribute
                   if n.op_type.startswith("Scatter") and a.name == "reduction"}
-    assert ("ScatterElements", "add") in reductions and ("ScatterND", "add") not in reductions
+    assert not {r for r in reductions if r[1] == "add"}
+    # the plan's sizes are dynamic; the geometry graph maps the calibration to the cells
+    dims = {i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in graph.graph.input}
+    assert all(isinstance(d, str) for d in dims["lss_cell_pairs"])
+    assert isinstance(dims["lss_pair_entry"][1], str)
+    geometry = onnx.load(str(fusion_dir / m["geometry"]["file"])).graph
+    assert [i.name for i in geometry.input] == ["camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego"]
+    assert [o.name for o in geometry.output] == ["lss_cell_index"]
     assert sorted(ops) == [o for o in m["onnx"]["op_types"] if "::" not in o]
     frames = m["parity"]["frames"]
-    assert len(frames) >= 2 and m["parity"]["trace_points"] not in [f["num_points"] for f in frames]
+    assert len(frames) >= 2
+    assert m["parity"]["trace_points"] not in [f["num_points"] for f in frames]
     for f in frames:
         for k, v in f.items():
             if k.endswith(("cls_logits.max_abs_err", "pts_norm.max_abs_err")):
                 assert v <= 1e-4
-        assert f["onnxruntime.labels_identical"] and f["torchscript.labels_identical"]
+        assert f["onnxruntime.labels_identical"]
+        assert f["torchscript.labels_identical"]
     removed = {r["group"] for r in m["stripped"]["removed"]}
-    assert "pts_bbox_head.transformer.decoder.0" in removed and "grid_mask" in removed
-    assert m["weights"]["init"] == "random" and m["gflops"] > 0 and m["params"] > 0
+    assert "pts_bbox_head.transformer.decoder.0" in removed
+    assert "grid_mask" in removed
+    assert m["weights"]["init"] == "random"
+    assert m["gflops"] > 0
+    assert m["params"] > 0
     import hashlib
     for name, info in m["files"].items():
         assert hashlib.sha256((fusion_dir / name).read_bytes()).hexdigest() == info["sha256"]
@@ -120,18 +135,22 @@ def test_ort_and_torchscript_match_eager_on_awkward_clouds(fusion_dir):
     wrapper = DeployModule(strip_for_deploy(model)[0]).eval()
     base = sample_inputs(model.cfg, num_points=10, seed=5)
     sess = ort.InferenceSession(str(fusion_dir / m["onnx"]["file"]), providers=["CPUExecutionProvider"])
+    planner = geometry_planner(ModelDir.open(fusion_dir))
     ts = torch.jit.load(str(fusion_dir / "model.ts"))
     for name, pts in _awkward_clouds(model.cfg).items():
         args = [base[k] for k in wrapper.input_names[:-1]] + [pts]
         with torch.no_grad():
             ref = dict(zip(wrapper.output_names, wrapper(*args)))
             got_ts = dict(zip(wrapper.output_names, ts(*args)))
-        got = dict(zip(wrapper.output_names, sess.run(None, {k: v.numpy() for k, v in zip(wrapper.input_names, args)})))
+        # the graph as a user calls it: sensor inputs plus the plan of their calibration
+        feeds = planner.feeds({k: v.numpy() for k, v in zip(wrapper.input_names, args)})
+        got = dict(zip(wrapper.output_names, sess.run(None, feeds)))
         for key in ("cls_logits", "pts_norm"):
             err = float(np.abs(ref[key].numpy() - got[key]).max())
             err_ts = float((ref[key] - got_ts[key]).abs().max())
             print(f"{name}: {key} ort={err:.2e} ts={err_ts:.2e}")
-            assert err <= 1e-4 and err_ts <= 1e-4, name
+            assert err <= 1e-4, name
+            assert err_ts <= 1e-4, name
         assert np.array_equal(ref["labels"].numpy(), got["labels"]), name
 
 
@@ -155,7 +174,9 @@ def test_camera_only_export(camera_dir):
     m = _manifest(camera_dir)
     assert [i["name"] for i in m["inputs"]] == ["img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego"]
     sess = ort.InferenceSession(str(camera_dir / m["onnx"]["file"]), providers=["CPUExecutionProvider"])
-    assert [i.name for i in sess.get_inputs()] == [i["name"] for i in m["inputs"]]
+    plan = [i["name"] for i in m["geometry"]["plan_inputs"]]
+    assert plan == ["lss_pair_entry", "lss_cell_pairs", "lss_cell_slot"]
+    assert [i.name for i in sess.get_inputs()] == [i["name"] for i in m["inputs"]] + plan
     assert m["point_cloud_range"] is None
 
 
@@ -170,10 +191,13 @@ def test_triton_config_matches_graph(fusion_dir):
 
     pb = model_config_pb2()
     cfg = text_format.Parse((fusion_dir / "config.pbtxt").read_text(), pb.ModelConfig())
-    assert cfg.backend == "onnxruntime" and cfg.max_batch_size == 0 and cfg.name == fusion_dir.name
+    assert cfg.backend == "onnxruntime"
+    assert cfg.max_batch_size == 0
+    assert cfg.name == fusion_dir.name
     assert (fusion_dir / "1" / cfg.default_model_filename).is_file()
     graph = onnx.load(str(fusion_dir / "1" / "model.onnx")).graph
-    types = {onnx.TensorProto.FLOAT: "TYPE_FP32", onnx.TensorProto.INT64: "TYPE_INT64"}
+    types = {onnx.TensorProto.FLOAT: "TYPE_FP32", onnx.TensorProto.INT64: "TYPE_INT64",
+             onnx.TensorProto.INT32: "TYPE_INT32"}
     for ours, theirs in ((cfg.input, graph.input), (cfg.output, graph.output)):
         assert [t.name for t in ours] == [t.name for t in theirs]
         for a, b in zip(ours, theirs):
@@ -189,12 +213,15 @@ def test_parity_gate_catches_a_wrong_graph(fusion_dir):
         model.pts_bbox_head.cls_branches[-1][-1].bias.add_(0.5)
     md = ModelDir.open(fusion_dir)
     frame = {k: v.numpy() for k, v in sample_inputs(model.cfg, num_points=3000).items()}
-    backends = {"onnxruntime": OrtBackend(fusion_dir / m["onnx"]["file"]), "torchscript": TorchScriptBackend(md)}
-    with pytest.raises(ExportError, match="onnxruntime cls_logits.*torchscript cls_logits"):
+    with pytest.raises(ValueError, match="LSS cell plan"):
+        OrtBackend(fusion_dir / m["onnx"]["file"])  # the bare graph needs its plan made
+    backends = {"onnxruntime": OrtBackend(md), "torchscript": TorchScriptBackend(md)}
+    with pytest.raises(ExportError, match=r"onnxruntime cls_logits.*torchscript cls_logits"):
         check_parity(EagerBackend(strip_for_deploy(model)[0]), backends, [frame])
     good = EagerBackend(strip_for_deploy(build_model("tiny_fusion", seed=0).eval())[0])
     rows = check_parity(good, backends, [frame])
-    assert rows[0]["onnxruntime.cls_logits.max_abs_err"] <= 1e-4 and rows[0]["torchscript.labels_identical"]
+    assert rows[0]["onnxruntime.cls_logits.max_abs_err"] <= 1e-4
+    assert rows[0]["torchscript.labels_identical"]
 
 
 def _cli(*args, timeout=600):
@@ -204,14 +231,22 @@ def _cli(*args, timeout=600):
 
 def test_cli_errors_are_one_clear_line(tmp_path):
     res = _cli(str(tmp_path / "missing.pth"), "--out", str(tmp_path / "o"))
-    assert res.returncode == 1 and "checkpoint not found" in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 1
+    assert "checkpoint not found" in res.stderr
+    assert "Traceback" not in res.stderr
     junk = tmp_path / "junk.pth"
     junk.write_bytes(b"not a checkpoint")
     res = _cli(str(junk), "--config", "tiny_camera", "--out", str(tmp_path / "o"))
-    assert res.returncode == 1 and "weights-only checkpoint" in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 1
+    assert "weights-only checkpoint" in res.stderr
+    assert "Traceback" not in res.stderr
     ckpt = tmp_path / "cam.pth"
     torch.save({"state_dict": build_model("tiny_camera", seed=0).state_dict()}, ckpt)
     res = _cli(str(ckpt), "--config", "tiny_fusion", "--out", str(tmp_path / "o"))
-    assert res.returncode == 1 and "lacks" in res.stderr and "lidar_modal_extractor" in res.stderr
+    assert res.returncode == 1
+    assert "lacks" in res.stderr
+    assert "lidar_modal_extractor" in res.stderr
     res = _cli("--help")
-    assert res.returncode == 0 and "--init" in res.stdout and "--opset" in res.stdout
+    assert res.returncode == 0
+    assert "--init" in res.stdout
+    assert "--opset" in res.stdout

@@ -113,25 +113,29 @@ def test_graph_is_standard_onnx(exported):
     assert proto.graph.input[0].type.tensor_type.shape.dim[0].dim_param
 
 
-@pytest.mark.parametrize("seed,n", [(1, 1777), (2, 5000)])
+@pytest.mark.parametrize(("seed", "n"), [(1, 1777), (2, 5000)])
 def test_parity_over_voxel_cap(exported, seed, n):
     pts = cloud(seed, n)
     full = hard_voxelize(torch.from_numpy(pts), VOXELIZE["voxel_size"], VOXELIZE["point_cloud_range"],
                          10, 10**6)
     assert len(full[1]) > CAP, "the cloud must occupy more voxels than the cap"
-    assert (full[2] > 10).sum() == 0 and (full[2] == 10).any()
+    assert (full[2] > 10).sum() == 0
+    assert (full[2] == 10).any()
     assert len(torch.unique(full[1], dim=0)) == len(full[1])
     res = compare(exported, pts)
-    voxels, coors, num_points, bev = res["ref"]
-    assert len(coors) == CAP and (num_points == 10).any() and (num_points > 1).sum() > 10
+    _voxels, coors, num_points, bev = res["ref"]
+    assert len(coors) == CAP
+    assert (num_points == 10).any()
+    assert (num_points > 1).sum() > 10
     assert np.abs(bev).max() > 0.1
 
 
 def test_parity_under_cap_with_duplicates_and_point_cap(exported):
     pts = cloud(3, 900, clusters=4, spread=0.02, outside=0.3)
     res = compare(exported, pts)
-    voxels, coors, num_points, bev = res["ref"]
-    assert 0 < len(coors) < CAP and (num_points == 10).sum() >= 4
+    _voxels, coors, num_points, bev = res["ref"]
+    assert 0 < len(coors) < CAP
+    assert (num_points == 10).sum() >= 4
     assert np.count_nonzero(bev) > 0
 
 
@@ -149,5 +153,7 @@ def test_parity_non_finite_points(exported):
                          ids=["empty", "none_in_range"])
 def test_parity_empty_bev(exported, points):
     res = compare(exported, points)
-    voxels, coors, num_points, bev = res["ref"]
-    assert voxels.shape == (0, 10, 5) and bev.shape == (1, 80, 100, 200) and not bev.any()
+    voxels, _coors, _num_points, bev = res["ref"]
+    assert voxels.shape == (0, 10, 5)
+    assert bev.shape == (1, 80, 100, 200)
+    assert not bev.any()

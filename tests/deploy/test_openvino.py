@@ -12,7 +12,7 @@ import pytest
 
 from admap.config.presets import ADMapConfig
 from admap.deploy.export import PARITY_TOL, parity_frames
-from admap.deploy.runtime import BACKENDS, ModelDir, OrtBackend, open_backend
+from admap.deploy.runtime import BACKENDS, ModelDir, OrtBackend, geometry_planner, open_backend
 from admap.deploy.sample_inputs import sample_inputs
 from serve.settings import BACKENDS as SERVICE_BACKENDS
 from serve.settings import Settings
@@ -24,12 +24,16 @@ def _cfg(model_dir) -> ADMapConfig:
     return ADMapConfig.from_dict(ModelDir.open(model_dir).manifest["config"])
 
 
-def _frames(model_dir) -> list[dict]:
+def _frames(model_dir, plan: bool = False) -> list[dict]:
     """A real synthetic frame (whole cloud) and the seeded awkward cloud (duplicate points,
-    dense voxels, points out of range)."""
+    dense voxels, points out of range); ``plan``: with the LSS plan inputs the graph takes."""
     cfg = _cfg(model_dir)
     awkward = {k: v.numpy() for k, v in sample_inputs(cfg, num_points=30_000, seed=5).items()}
-    return parity_frames(cfg, [0], seed=11) + [awkward]
+    frames = [*parity_frames(cfg, [0], seed=11), awkward]
+    if plan:
+        planner = geometry_planner(ModelDir.open(model_dir))
+        frames = [planner.feeds(f) for f in frames]
+    return frames
 
 
 def int64_extremes(model: onnx.ModelProto, frames: list[dict]) -> dict[str, tuple[str, int]]:
@@ -65,7 +69,7 @@ def test_int64_values_stay_below_2_31(fusion_model):
     model = onnx.load(str(md.file("onnx")))
     ops = {n.op_type for n in model.graph.node}
     assert not ops & {"BitShift", "BitwiseOr", "BitwiseAnd"}, "packed int64 keys are back"
-    worst = int64_extremes(model, _frames(fusion_model))
+    worst = int64_extremes(model, _frames(fusion_model, plan=True))
     assert len(worst) > 50
     # constants such as INT64_MAX as a Slice end ("to the end") are clamped by every runtime
     slice_bounds = {i for n in model.graph.node if n.op_type == "Slice" for i in n.input[1:3]}
@@ -75,7 +79,8 @@ def test_int64_values_stay_below_2_31(fusion_model):
 
 
 def test_openvino_is_a_registered_backend():
-    assert "openvino" in BACKENDS and "openvino" in SERVICE_BACKENDS
+    assert "openvino" in BACKENDS
+    assert "openvino" in SERVICE_BACKENDS
     assert Settings(model_dir="x", backend="openvino").check().backend == "openvino"
 
 

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from admap import build_model
-from admap.deploy.runtime import EagerBackend
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.strip import DeployModule, strip_for_deploy
+from admap.deploy.torch_runtime import EagerBackend
 from tests import REPO
 
 TRACE_POINTS = 3000

@@ -44,7 +44,8 @@ def test_head_forward_deploy_dynamo_onnx_matches_torch(tmp_path):
     export_onnx_graph(model, (bev,), path, input_names=["bev"])
     graph = onnx.load(str(path)).graph
     ops = {n.op_type for n in graph.node}
-    assert "GridSample" in ops and "TopK" in ops
+    assert "GridSample" in ops
+    assert "TopK" in ops
     assert not ops & {"If", "Loop", "Scan"}, ops
     sess = _session(str(path))
     with torch.no_grad():

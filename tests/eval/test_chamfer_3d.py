@@ -22,7 +22,7 @@ CLASSES = ("divider", "ped_crossing", "boundary", "centerline")
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_height_offset_counts_in_the_chamfer_distance(backend):
     # same (x, y), 0.8 m higher: planar buffers intersect, CD = 0.8 -> FP at 0.5 m, TP at 1.0 / 1.5 m
-    preds = [MapElement(e.cls, e.points + [0.0, 0.0, 0.8], 0.9) for e in GTS]
+    preds = [MapElement(e.cls, e.points + np.array([0.0, 0.0, 0.8]), 0.9) for e in GTS]
     r = evaluate({"a": preds}, {"a": GTS}, classes=CLASSES, backend=backend)
     for c in ("divider", "boundary", "centerline"):
         assert r["AP"][c] == {"0.5": 0.0, "1.0": 1.0, "1.5": 1.0}
@@ -32,13 +32,14 @@ def test_height_offset_counts_in_the_chamfer_distance(backend):
     assert r["counts"]["ped_crossing"] == {"gt": 0, "pred": 0}
     exact = evaluate({"a": [MapElement(e.cls, e.points, 0.9) for e in GTS]}, {"a": GTS}, classes=CLASSES,
                      backend=backend)
-    assert exact["mAP_classes_with_gt"] == 1.0 and exact["ACD"] == 0.0
+    assert exact["mAP_classes_with_gt"] == 1.0
+    assert exact["ACD"] == 0.0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_buffers_are_planar(backend):
     # 3 m above the GT: far in 3-D, but the 2 m planar buffers intersect, so the pair is scored (and misses)
-    r = evaluate({"a": [MapElement("divider", GTS[0].points + [0.0, 0.0, 3.0], 0.9)]}, {"a": GTS[:1]},
+    r = evaluate({"a": [MapElement("divider", GTS[0].points + np.array([0.0, 0.0, 3.0]), 0.9)]}, {"a": GTS[:1]},
                  classes=("divider",), backend=backend)
     assert r["AP"]["divider"] == {"0.5": 0.0, "1.0": 0.0, "1.5": 0.0}
     assert r["counts"]["divider"] == {"gt": 1, "pred": 1}
@@ -47,7 +48,8 @@ def test_buffers_are_planar(backend):
 def test_resampling_keeps_z():
     p = resample_polyline(np.array([[0.0, 0.0, 0.0], [0.0, 10.0, 2.0]]), 11)
     assert p.shape == (11, 3)
-    assert np.allclose(p[:, 1], np.arange(11.0)) and np.allclose(p[:, 2], np.arange(11.0) / 5)
+    assert np.allclose(p[:, 1], np.arange(11.0))
+    assert np.allclose(p[:, 2], np.arange(11.0) / 5)
 
 
 def test_mixed_coordinate_counts_are_refused():

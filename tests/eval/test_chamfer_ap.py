@@ -8,10 +8,19 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from admap.data import FrameError, MapElement
-from admap.eval import (HAVE_SHAPELY, average_precision, buffer_pairs, chamfer_distance, evaluate, match_frame,
-                        parse_frames, resample_polyline)
+from admap.eval import (
+    HAVE_SHAPELY,
+    average_precision,
+    buffer_pairs,
+    chamfer_distance,
+    evaluate,
+    match_frame,
+    parse_frames,
+    resample_polyline,
+)
 from admap.eval.__main__ import main as eval_main
-from admap.eval.chamfer_ap import _sample_pred, chamfer_pairs
+from admap.eval.chamfer_ap import _sample_pred
+from admap.eval.polylines import chamfer_pairs
 
 BACKENDS = ["shapely", "fallback"] if HAVE_SHAPELY else ["fallback"]
 
@@ -40,7 +49,8 @@ GTS = [gt("divider", line(-10, -5, -10, 5)), gt("ped_crossing", line(0, -5, 0, 5
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_perfect(backend):
     r = evaluate({"a": [pred(e.cls, e.points, 0.9) for e in GTS]}, {"a": GTS}, backend=backend)
-    assert r["mAP"] == 1.0 and r["mAP_classes_with_gt"] == 1.0
+    assert r["mAP"] == 1.0
+    assert r["mAP_classes_with_gt"] == 1.0
     assert all(v == 1.0 for c in r["AP"].values() for v in c.values())
     assert r["ACD"] == 0.0
 
@@ -49,7 +59,7 @@ def test_perfect(backend):
 def test_shift_by_0_7_m(backend):
     # parallel 10 m segments 0.7 m apart: each resampled point is 0.7 m from its partner -> CD = 0.7.
     # TP at 1.0 and 1.5 m, FP at 0.5 m: AP = 0, 1, 1 -> class AP 2/3, mAP 2/3.
-    r = evaluate({"a": [pred(e.cls, e.points + [0.7, 0.0], 0.9) for e in GTS]}, {"a": GTS}, backend=backend)
+    r = evaluate({"a": [pred(e.cls, e.points + np.array([0.7, 0.0]), 0.9) for e in GTS]}, {"a": GTS}, backend=backend)
     for c in ("divider", "ped_crossing", "boundary"):
         assert ap_of(r, c) == {"0.5": 0.0, "1.0": 1.0, "1.5": 1.0}
         assert r["AP_class"][c] == pytest.approx(2 / 3)
@@ -154,7 +164,8 @@ def test_match_frame_is_greedy_by_score():
 def test_resampling():
     p = resample_polyline(np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 1.0]]))
     assert p.shape == (100, 2)
-    assert np.allclose(p[0], [0, 0]) and np.allclose(p[-1], [3, 1])
+    assert np.allclose(p[0], [0, 0])
+    assert np.allclose(p[-1], [3, 1])
     arc = np.where(p[:, 1] > 0, 3.0 + p[:, 1], p[:, 0])
     assert np.allclose(arc, np.linspace(0, 4, 100), atol=1e-12)
     assert np.allclose(resample_polyline(np.array([[1.0, 2.0], [1.0, 2.0]])), [1.0, 2.0])
@@ -162,7 +173,8 @@ def test_resampling():
     assert np.array_equal(_sample_pred(uneven), uneven)
 
 
-@pytest.mark.parametrize("dim,seed,n_pred,n_gt,chunk", [(2, 1, 7, 4, 5), (3, 2, 5, 3, 4)], ids=["2d", "3d"])
+@pytest.mark.parametrize(("dim", "seed", "n_pred", "n_gt", "chunk"), [(2, 1, 7, 4, 5), (3, 2, 5, 3, 4)],
+                         ids=["2d", "3d"])
 def test_chamfer_is_bitwise_the_reference_formula(dim, seed, n_pred, n_gt, chunk):
     # reference: dist = scipy cdist; (dist.min(-1).mean() + dist.min(-2).mean()) / 2
     rng = np.random.default_rng(seed)
@@ -177,13 +189,15 @@ def test_jitter_is_zero_for_exact_and_positive_for_zigzag():
     g = [gt("divider", line(0, 0, 0, 19))]
     zig = np.stack([np.where(np.arange(20) % 2, 0.3, -0.3), np.arange(20.0)], -1)
     r = evaluate({"a": [pred("divider", line(0, 0, 0, 19), 0.9)]}, {"a": g})
-    assert r["jitter"]["divider"]["turning_deg"] == 0.0 and r["jitter"]["divider"]["energy"] == 0.0
+    assert r["jitter"]["divider"]["turning_deg"] == 0.0
+    assert r["jitter"]["divider"]["energy"] == 0.0
     r = evaluate({"a": [pred("divider", zig, 0.9)]}, {"a": g})
     j = r["jitter"]["divider"]
     # each interior vertex turns by 2 * atan(0.6 / 1) = 61.9 deg; second difference 1.2 m -> energy 1.44
     assert j["pairs"] == 1
     assert j["turning_deg"] == pytest.approx(2 * np.degrees(np.arctan(0.6)), rel=1e-6)
-    assert j["energy"] == pytest.approx(1.44, rel=1e-6) and j["energy_gt"] == 0.0
+    assert j["energy"] == pytest.approx(1.44, rel=1e-6)
+    assert j["energy_gt"] == 0.0
 
 
 def test_parse_errors():
@@ -230,4 +244,5 @@ def test_cli_module_entry_point(tmp_path):
     r = subprocess.run([sys.executable, "-m", "admap.eval", str(tmp_path / "pred.json"), str(tmp_path / "gt.json"),
                         "--backend", "fallback"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert "mAP 0.5556" in r.stdout and "buffers: fallback" in r.stdout
+    assert "mAP 0.5556" in r.stdout
+    assert "buffers: fallback" in r.stdout

@@ -4,7 +4,7 @@ import pytest
 
 from admap.data import MAP_CLASSES, MapElement
 from admap.eval import HAVE_SHAPELY, buffer_pairs, chamfer_distance, evaluate, resample_polyline
-from admap.eval.chamfer_ap import buffer_pieces
+from admap.eval.buffers import buffer_pieces
 
 SEEDS = range(6)
 

@@ -26,7 +26,8 @@ def test_ground_point_projects_where_expected(frame):
     runs = project_polyline(frame, "CAM_FRONT", np.array([[0.0, 10.06], [0.0, 20.06]]))
     assert len(runs) == 1
     u, v = runs[0][0]
-    assert u == pytest.approx(800, abs=1e-6) and v == pytest.approx(450 + 1000 * 1.5 / 10.0, abs=1e-6)
+    assert u == pytest.approx(800, abs=1e-6)
+    assert v == pytest.approx(450 + 1000 * 1.5 / 10.0, abs=1e-6)
     u, v = runs[0][-1]
     assert v == pytest.approx(450 + 1000 * 1.5 / 20.0, abs=1e-6)
 
@@ -34,15 +35,18 @@ def test_ground_point_projects_where_expected(frame):
 def test_points_behind_the_camera_are_skipped(frame):
     through = np.array([[2.0, -20.0], [2.0, 20.0]])
     runs = project_polyline(frame, "CAM_FRONT", through)
-    assert len(runs) == 1 and np.all(runs[0][:, 1] > 450)
+    assert len(runs) == 1
+    assert np.all(runs[0][:, 1] > 450)
     assert project_polyline(frame, "CAM_FRONT", np.array([[2.0, -20.0], [2.0, -5.0]])) == []
     back = project_polyline(frame, "CAM_BACK", through)
-    assert len(back) == 1 and np.all(back[0][:, 1] > 450)
+    assert len(back) == 1
+    assert np.all(back[0][:, 1] > 450)
 
 
 def test_densify_bounds_segment_length():
     p = densify(np.array([[0.0, 0.0], [0.0, 3.2], [1.0, 3.2]]), step=0.5)
-    assert np.allclose(p[0], [0, 0]) and np.allclose(p[-1], [1, 3.2])
+    assert np.allclose(p[0], [0, 0])
+    assert np.allclose(p[-1], [1, 3.2])
     assert np.linalg.norm(np.diff(p, axis=0), axis=1).max() <= 0.5 + 1e-12
 
 
@@ -59,7 +63,8 @@ def test_render_draws_gt_and_predictions(frame, tmp_path):
     fig = render(frame, preds, score_threshold=0.3, out=out)
     assert "1 predictions" in fig._suptitle.get_text()
     img = Image.open(out)
-    assert img.format == "PNG" and img.size == (1950, 660)
+    assert img.format == "PNG"
+    assert img.size == (1950, 660)
     for cls in ("divider", "ped_crossing", "boundary"):
         assert _has_color(out, CLASS_COLORS[cls]), cls
     gt_only = tmp_path / "g.png"

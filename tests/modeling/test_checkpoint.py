@@ -8,9 +8,7 @@ import torch
 
 from admap import build_model
 from admap.config.official import config_from_official
-from admap.modeling.checkpoint import (CheckpointError, load_checkpoint, load_model, read_checkpoint,
-                              save_checkpoint)
-
+from admap.modeling.checkpoint import CheckpointError, load_checkpoint, load_model, read_checkpoint, save_checkpoint
 from tests.config.official_configs import config_text
 
 KEY_LISTS = {"ADMap_fusion_24e": "nuscenes_fusion", "ADMap_cam_24e": "nuscenes_camera",
@@ -74,7 +72,8 @@ def test_roundtrip_and_embedded_config(tiny, tmp_path):
     p = tmp_path / "ours.pth"
     save_checkpoint(tiny, p)
     model, report = load_model(p)
-    assert model.cfg == tiny.cfg and len(report.loaded) == len(tiny.state_dict())
+    assert model.cfg == tiny.cfg
+    assert len(report.loaded) == len(tiny.state_dict())
     for k, v in tiny.state_dict().items():
         assert torch.equal(model.state_dict()[k], v)
 
@@ -87,7 +86,8 @@ def test_official_checkpoint_with_meta_config(tmp_path):
     torch.save({"meta": {"config": text, "mmcv_version": "1.4.0", "epoch": 24},
                 "state_dict": {f"module.{k}": v for k, v in src.state_dict().items()}}, p)
     model, report = load_model(p)
-    assert model.cfg.resnet_depth == 18 and model.cfg.num_decoder_layers == 1
+    assert model.cfg.resnet_depth == 18
+    assert model.cfg.num_decoder_layers == 1
     assert len(report.loaded) == len(src.state_dict())
 
 

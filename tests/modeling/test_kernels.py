@@ -14,7 +14,8 @@ def test_gather_workspace_is_per_thread_and_grows():
     small = kernels.workspace(like, 10)
     assert kernels.workspace(like, 10).data_ptr() == small.data_ptr()
     big = kernels.workspace(like, 10_000)
-    assert big.numel() == 10_000 and kernels.workspace(like, 10).data_ptr() == big.data_ptr()
+    assert big.numel() == 10_000
+    assert kernels.workspace(like, 10).data_ptr() == big.data_ptr()
     other = []
     t = threading.Thread(target=lambda: other.append(kernels.workspace(like, 10).data_ptr()))
     t.start()

@@ -7,8 +7,9 @@ from admap import build_model
 from admap.config.presets import PRESETS
 from admap.deploy.elements import OutputError, decode_elements, elements_for
 from admap.deploy.sample_inputs import sample_inputs
-from admap.deploy.specs import output_specs
 from admap.modeling.model import ADMap
+from admap.structures.specs import output_specs
+from tests import built_once
 
 
 def _shapes(out: dict) -> dict:
@@ -16,25 +17,26 @@ def _shapes(out: dict) -> dict:
             for k, v in out.items()}
 
 
-_RUNS: dict = {}
-
-
 def _run(name: str):
-    """(model, inputs, bev, intermediates, forward_full, forward_deploy), built once per module."""
-    if name not in _RUNS:
-        model = build_model(name, seed=0).eval()
-        inputs = sample_inputs(model.cfg, num_points=2000, seed=1)
-        with torch.no_grad():
-            bev, inter = model.bev(**inputs, return_intermediates=True)
-            full = model.forward_full(**inputs)
-            dep = model.forward_deploy(**inputs)
-        _RUNS[name] = model, inputs, bev, inter, full, dep
-    return _RUNS[name]
+    """(model, inputs, bev, intermediates, forward_full, forward_deploy) of one tiny preset."""
+    model = build_model(name, seed=0).eval()
+    inputs = sample_inputs(model.cfg, num_points=2000, seed=1)
+    with torch.no_grad():
+        bev, inter = model.bev(**inputs, return_intermediates=True)
+        full = model.forward_full(**inputs)
+        dep = model.forward_deploy(**inputs)
+    return model, inputs, bev, inter, full, dep
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """name -> :func:`_run` of it, each built once for this module."""
+    return built_once(_run)
 
 
 @pytest.fixture(params=["tiny_maptrv2", "tiny_admapv2"])
-def run(request):
-    return _run(request.param)
+def run(request, runs):
+    return runs(request.param)
 
 
 def test_training_structure_shapes(run):
@@ -96,8 +98,8 @@ def _perturb_one2many(head):
             head.instance_embedding.weight[head.num_vec:], generator=torch.Generator().manual_seed(0))
 
 
-def test_maptrv2_one2one_ignores_one2many():
-    model, _, bev, _, _, _ = _run("tiny_maptrv2")
+def test_maptrv2_one2one_ignores_one2many(runs):
+    model, _, bev, _, _, _ = runs("tiny_maptrv2")
     head = model.pts_bbox_head
     before, cls, pts = _head_outputs(head, bev)
     # inference runs the one2one queries alone and equals the training structure's one2one part
@@ -113,12 +115,13 @@ def test_maptrv2_one2one_ignores_one2many():
     for key in ("all_cls_scores", "all_pts_preds"):
         torch.testing.assert_close(after[key], before[key], atol=1e-6, rtol=0)
         assert float((after["one2many_outs"][key] - before["one2many_outs"][key]).abs().max()) > 1e-3
-    assert torch.equal(cls2, cls) and torch.equal(pts2, pts)
+    assert torch.equal(cls2, cls)
+    assert torch.equal(pts2, pts)
 
 
-def test_admapv2_one2many_queries_change_one2one():
+def test_admapv2_one2many_queries_change_one2one(runs):
     """ADMap's layers never mask the groups (IIA / self-attention see all instances)."""
-    model, _, bev, _, _, _ = _run("tiny_admapv2")
+    model, _, bev, _, _, _ = runs("tiny_admapv2")
     head = model.pts_bbox_head
     before, cls, pts = _head_outputs(head, bev)
     torch.testing.assert_close(cls, before["all_cls_scores"][head.final_stack, -1], atol=1e-5, rtol=0)
@@ -130,7 +133,8 @@ def test_admapv2_one2many_queries_change_one2one():
         with torch.no_grad():
             head.instance_embedding.weight.copy_(saved)
     assert float((after["all_cls_scores"] - before["all_cls_scores"]).abs().max()) > 1e-4
-    assert float((cls2 - cls).abs().max()) > 1e-4 and float((pts2 - pts).abs().max()) > 1e-5
+    assert float((cls2 - cls).abs().max()) > 1e-4
+    assert float((pts2 - pts).abs().max()) > 1e-5
 
 
 def test_training_forward_has_gradients_everywhere():
@@ -143,7 +147,8 @@ def test_training_forward_has_gradients_everywhere():
     for p in (head.instance_embedding.weight, head.seg_head[0].weight, head.pv_seg_head[2].bias,
               head.transformer.decoder.layers[0].attentions[0].attn.in_proj_weight,
               head.transformer.encoder.depth_net.depth_conv[4].weight):
-        assert p.grad is not None and float(p.grad.abs().sum()) > 0
+        assert p.grad is not None
+        assert float(p.grad.abs().sum()) > 0
 
 
 def test_3d_points():
@@ -155,13 +160,15 @@ def test_3d_points():
     with torch.no_grad():
         inputs = sample_inputs(cfg, seed=3)
         full, dep = model.forward_full(**inputs), model.forward_deploy(**inputs)
-    assert full["all_pts_preds"].shape[-1] == 3 and full["one2many_outs"]["all_pts_preds"].shape[-1] == 3
+    assert full["all_pts_preds"].shape[-1] == 3
+    assert full["one2many_outs"]["all_pts_preds"].shape[-1] == 3
     assert full["all_bbox_preds"].shape[-1] == 4  # boxes from (x, y) only
     specs = {sp.name: sp.shape for sp in output_specs(cfg)}
     assert dep["pts"].shape == specs["pts"] == (1, cfg.max_num, cfg.num_pts, 3)
     assert dep["pts_norm"].shape == specs["pts_norm"] == (1, cfg.num_vec, cfg.num_pts, 3)
     z = dep["pts"][..., 2]
-    assert float(z.min()) >= cfg.pc_range[2] - 1e-4 and float(z.max()) <= cfg.pc_range[5] + 1e-4
+    assert float(z.min()) >= cfg.pc_range[2] - 1e-4
+    assert float(z.max()) <= cfg.pc_range[5] + 1e-4
     torch.testing.assert_close(dep["pts_norm"], full["final_pts_norm"], atol=1e-5, rtol=0)
     els = elements_for(cfg, dep)
     assert els[0].points.shape == (cfg.num_pts, 3)

@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from admap import build_model
-from admap.deploy.specs import InputError
 from admap.deploy.sample_inputs import sample_inputs
+from admap.structures.specs import InputError
 
 DEPLOY_KEYS = ("img", "camera2ego", "camera_intrinsics", "img_aug_matrix", "lidar2ego", "points")
 
@@ -24,14 +24,16 @@ def test_deploy_outputs(tiny):
     cfg = model.cfg
     with torch.no_grad():
         out = model.predict(*_args(inputs))
-    assert out["scores"].shape == (1, cfg.max_num) and out["labels"].dtype == torch.int64
+    assert out["scores"].shape == (1, cfg.max_num)
+    assert out["labels"].dtype == torch.int64
     assert out["pts"].shape == (1, cfg.max_num, cfg.num_pts, 2)
     assert out["cls_logits"].shape == (1, cfg.num_vec, cfg.num_classes)
     assert out["pts_norm"].shape == (1, cfg.num_vec, cfg.num_pts, 2)
     assert bool((out["scores"][0, :-1] >= out["scores"][0, 1:]).all())
     assert bool(((out["pts_norm"] >= 0) & (out["pts_norm"] <= 1)).all())
     x = out["pts"][..., 0]
-    assert float(x.min()) >= cfg.pc_range[0] - 1e-4 and float(x.max()) <= cfg.pc_range[3] + 1e-4
+    assert float(x.min()) >= cfg.pc_range[0] - 1e-4
+    assert float(x.max()) <= cfg.pc_range[3] + 1e-4
     assert bool((out["labels"] < cfg.num_classes).all())
 
 
@@ -71,7 +73,7 @@ def test_seeded_build_is_reproducible():
     assert any(not torch.equal(a[k], c[k]) for k in a if a[k].is_floating_point())
 
 
-@pytest.mark.parametrize("field,mutate,match", [
+@pytest.mark.parametrize(("field", "mutate", "match"), [
     ("img", lambda d: d.update(img=d["img"][:, :-1]), "cameras"),
     ("img", lambda d: d.update(img=d["img"][..., :-32]), "expected images of"),
     ("img", lambda d: d.update(img=d["img"].double()), "float32"),
@@ -95,10 +97,9 @@ def test_bad_inputs_name_the_field(field, mutate, match):
 
 
 def test_camera_model_rejects_points_and_accepts_3x3_intrinsics():
-    # the export formulation: its BEV sum (scatter_add) adds in a fixed order, while the eager
-    # index_put(accumulate=True) order varies between multi-threaded runs, so the exact
-    # comparison below would be flaky
-    model = build_model("tiny_camera", seed=0, exportable=True).eval()
+    # both formulations sum each BEV cell in a fixed order, so the outputs compare exactly;
+    # the eager one also reuses its geometry (the same 4x4 intrinsics reach the LSS)
+    model = build_model("tiny_camera", seed=0).eval()
     d = sample_inputs(model.cfg)
     with pytest.raises(InputError, match="no points"):
         model.predict(*_args(d)[:5], torch.zeros(3, 5))
@@ -106,6 +107,7 @@ def test_camera_model_rejects_points_and_accepts_3x3_intrinsics():
     a = model.predict(d["img"], d["camera2ego"], k3, d["img_aug_matrix"], d["lidar2ego"])
     b = model.predict(*_args(d)[:5])
     torch.testing.assert_close(a["pts_norm"], b["pts_norm"], atol=0, rtol=0)
+    assert model.pts_bbox_head.transformer.encoder.geometry_cache.hits >= 1
 
 
 def test_paper_size_fusion_shapes():
@@ -120,7 +122,8 @@ def test_paper_size_fusion_shapes():
     assert inter["depth"].shape == (1, 6, 68, 15, 25)
     assert inter["lidar_bev"].shape == (1, 256, 25, 50)
     assert bev.shape == (1, 256, 200, 100)
-    assert out["pts"].shape == (1, 50, 20, 2) and out["cls_logits"].shape == (1, 50, 3)
+    assert out["pts"].shape == (1, 50, 20, 2)
+    assert out["cls_logits"].shape == (1, 50, 3)
     n_params = sum(p.numel() for p in model.parameters())
     assert 60e6 < n_params < 130e6
 
@@ -138,9 +141,11 @@ def test_export_formulation_equals_eager():
     eager = build_model("tiny_fusion", seed=0).eval()
     export = build_model("tiny_fusion", seed=0, exportable=True).eval()
     a, b = eager.state_dict(), export.state_dict()
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
     assert {t for t, _ in _flags(export)} == FLAGGED
-    assert all(f for _, f in _flags(export)) and not any(f for _, f in _flags(eager))
+    assert all(f for _, f in _flags(export))
+    assert not any(f for _, f in _flags(eager))
     inputs = sample_inputs(eager.cfg)
     with torch.no_grad():
         out_eager, out_export = eager.forward_deploy(**inputs), export.forward_deploy(**inputs)
@@ -156,12 +161,13 @@ def test_set_exportable_flips_every_flagged_layer():
     """``set_exportable`` switches every layer with two formulations, in place; the deploy
     copy of ``strip_for_deploy`` is switched to the export one (the model is left as it is)
     and the eager backend switches its model back."""
-    from admap.deploy.runtime import EagerBackend
     from admap.deploy.strip import set_exportable, strip_for_deploy
+    from admap.deploy.torch_runtime import EagerBackend
 
     model = build_model("tiny_fusion", seed=0).eval()
     n = len(_flags(model))
-    assert n > 10 and {t for t, _ in _flags(model)} == FLAGGED
+    assert n > 10
+    assert {t for t, _ in _flags(model)} == FLAGGED
     assert set_exportable(model, True) is model
     assert [f for _, f in _flags(model)] == [True] * n
     set_exportable(model, False)

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from tests import REPO
+
 NUM_FRAMES = 8
 START_TIMEOUT_S = 120
 
@@ -139,7 +140,10 @@ def error_of(resp: httpx.Response) -> dict:
     body = resp.json()
     assert set(body) == {"error"}, body
     err = body["error"]
-    assert isinstance(err["field"], str) and err["field"] and isinstance(err["message"], str) and err["message"]
+    assert isinstance(err["field"], str)
+    assert err["field"]
+    assert isinstance(err["message"], str)
+    assert err["message"]
     return err
 
 

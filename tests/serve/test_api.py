@@ -14,7 +14,6 @@ import pytest
 from tests.serve.support import API_TOKEN, REPO, error_of, parts_of, post, reference_outputs, same_elements
 
 
-
 def _elements_from_outputs(out: dict, class_names: list, threshold: float = 0.0) -> list:
     order = np.argsort(-out["scores"][0], kind="stable")
     return [{"class": class_names[int(out["labels"][0, i])], "label": int(out["labels"][0, i]),
@@ -26,14 +25,21 @@ def test_health_ready_model(fusion_server, fusion_model):
     manifest = json.loads((fusion_model / "manifest.json").read_text())
     assert httpx.get(fusion_server.url + "/healthz").json() == {"status": "alive"}
     ready = httpx.get(fusion_server.url + "/readyz")
-    assert ready.status_code == 200 and ready.json()["ready"] and ready.json()["model_id"] == manifest["model_id"]
+    assert ready.status_code == 200
+    assert ready.json()["ready"]
+    assert ready.json()["model_id"] == manifest["model_id"]
     info = httpx.get(fusion_server.url + "/v1/model").json()
-    assert info["model_id"] == manifest["model_id"] and info["modality"] == "fusion" and info["backend"] == "ort"
-    assert info["camera_names"] == manifest["camera_names"] and info["class_names"] == manifest["class_names"]
-    assert info["inputs"] == manifest["inputs"] and info["outputs"] == manifest["outputs"]
+    assert info["model_id"] == manifest["model_id"]
+    assert info["modality"] == "fusion"
+    assert info["backend"] == "ort"
+    assert info["camera_names"] == manifest["camera_names"]
+    assert info["class_names"] == manifest["class_names"]
+    assert info["inputs"] == manifest["inputs"]
+    assert info["outputs"] == manifest["outputs"]
     assert info["request"]["required_parts"] == manifest["camera_names"] + ["calibration", "points"]
     assert info["request"]["limits"]["max_points"] == 300_000
-    assert info["request"]["default_score_threshold"] == 0.3 and info["request"]["auth"] == "none"
+    assert info["request"]["default_score_threshold"] == 0.3
+    assert info["request"]["auth"] == "none"
     assert "sha256" not in json.dumps(info)
 
 
@@ -44,19 +50,24 @@ def test_openapi_describes_the_frame(fusion_server, fusion_model):
     body = op["requestBody"]["content"]["multipart/form-data"]
     props = body["schema"]["properties"]
     assert set(props) == set(cams) | {"calibration", "points"}
-    assert body["schema"]["required"] == cams + ["calibration", "points"]
+    assert body["schema"]["required"] == [*cams, "calibration", "points"]
     assert all(props[c]["format"] == "binary" and "JPEG or PNG" in props[c]["description"] for c in cams)
-    assert "intrinsics" in props["calibration"]["description"] and "lidar2ego" in props["calibration"]["description"]
-    assert "little-endian float32" in props["points"]["description"] and "N x 5" in props["points"]["description"]
+    assert "intrinsics" in props["calibration"]["description"]
+    assert "lidar2ego" in props["calibration"]["description"]
+    assert "little-endian float32" in props["points"]["description"]
+    assert "N x 5" in props["points"]["description"]
     assert body["encoding"]["points"]["contentType"] == "application/octet-stream"
     assert body["encoding"]["calibration"]["contentType"] == "application/json"
     assert "min(900/H, 1600/W)" in op["description"]
     params = {p["name"]: p for p in op["parameters"]}
-    assert "score_threshold" in params and "0.3" in params["score_threshold"]["description"]
+    assert "score_threshold" in params
+    assert "0.3" in params["score_threshold"]["description"]
     assert {"400", "413", "415", "422", "503"} <= set(op["responses"])
-    assert "security" not in op and "401" not in op["responses"], "no ADMAP_API_TOKEN: no auth in the contract"
+    assert "security" not in op, "no ADMAP_API_TOKEN: no auth in the contract"
+    assert "401" not in op["responses"], "no ADMAP_API_TOKEN: no auth in the contract"
     schemas = spec["components"]["schemas"]
-    assert "class" in schemas["Element"]["properties"] and "timing_ms" in schemas["PredictResponse"]["properties"]
+    assert "class" in schemas["Element"]["properties"]
+    assert "timing_ms" in schemas["PredictResponse"]["properties"]
     assert httpx.get(fusion_server.url + "/docs").status_code == 200
 
 
@@ -68,15 +79,20 @@ def test_predict_matches_the_model_run_directly(fusion_server, fusion_model, fra
     body = r.json()
     want = _elements_from_outputs(reference_outputs(fusion_model, frames[4]), manifest["class_names"])
     assert same_elements(body["elements"], want)
-    assert body["model_id"] == manifest["model_id"] and body["coordinate_frame"] == "lidar" and body["units"] == "m"
-    assert body["num_points"] == len(frames[4]["points.bin"]) // 20 and body["warnings"] == []
+    assert body["model_id"] == manifest["model_id"]
+    assert body["coordinate_frame"] == "lidar"
+    assert body["units"] == "m"
+    assert body["num_points"] == len(frames[4]["points.bin"]) // 20
+    assert body["warnings"] == []
     scores = [e["score"] for e in body["elements"]]
     assert scores == sorted(scores, reverse=True)
     assert body["num_elements"] == len(scores) == manifest["config"]["max_num"]
     assert all(len(e["points"]) == manifest["config"]["num_pts"] and len(e["points"][0]) == 2 for e in body["elements"])
     t = body["timing_ms"]
     assert set(t) == {"receive", "decode", "preprocess", "queue", "inference", "postprocess", "total"}
-    assert all(v >= 0 for v in t.values()) and t["inference"] > 0 and t["decode"] > 0
+    assert all(v >= 0 for v in t.values())
+    assert t["inference"] > 0
+    assert t["decode"] > 0
     assert t["total"] >= t["decode"] + t["preprocess"] + t["inference"]
 
 
@@ -96,7 +112,7 @@ def test_binds_loopback_by_default(fusion_server):
     """Started without --host: reachable on 127.0.0.1, not on another loopback address."""
     with socket.create_connection(("127.0.0.1", fusion_server.port), timeout=5):
         pass
-    with pytest.raises(OSError):
+    with pytest.raises(ConnectionRefusedError):  # nothing listens there: refused, not a timeout
         socket.create_connection(("127.0.0.2", fusion_server.port), timeout=5).close()
 
 
@@ -113,18 +129,22 @@ def test_client_cli(fusion_server, frame_dir, tmp_path):
     first = body["elements"][0]
     assert lines[1].split()[0] == first["class"]
     assert float(lines[1].split()[1]) == pytest.approx(first["score"], abs=1e-3)
-    assert f"{first['points'][0][0]:8.3f}" in lines[1] and f"{first['points'][-1][1]:8.3f}" in lines[1]
+    assert f"{first['points'][0][0]:8.3f}" in lines[1]
+    assert f"{first['points'][-1][1]:8.3f}" in lines[1]
 
 
 def test_client_cli_errors(camera_server, frame_dir, tmp_path):
     denied = subprocess.run([sys.executable, "-m", "serve.client", str(frame_dir), "--url", camera_server.url],
                             cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert denied.returncode == 1 and "401" in denied.stderr and "authorization" in denied.stderr
+    assert denied.returncode == 1
+    assert "401" in denied.stderr
+    assert "authorization" in denied.stderr
     empty = tmp_path / "empty"
     empty.mkdir()
     missing = subprocess.run([sys.executable, "-m", "serve.client", str(empty)], cwd=REPO, capture_output=True,
                              text=True, timeout=60)
-    assert missing.returncode == 2 and "no camera images" in missing.stderr
+    assert missing.returncode == 2
+    assert "no camera images" in missing.stderr
 
 
 def test_bearer_token(camera_server, frames):
@@ -138,7 +158,8 @@ def test_bearer_token(camera_server, frames):
     assert httpx.get(camera_server.url + "/healthz").status_code == 200
     assert httpx.get(camera_server.url + "/v1/model").json()["request"]["auth"] == "bearer"
     op = httpx.get(camera_server.url + "/openapi.json").json()["paths"]["/predict"]["post"]
-    assert op["security"] == [{"HTTPBearer": []}] and "401" in op["responses"]
+    assert op["security"] == [{"HTTPBearer": []}]
+    assert "401" in op["responses"]
     ok = post(camera_server.url, parts_of(frames[0]), {"score_threshold": 0},
               headers={"Authorization": f"Bearer {API_TOKEN}"})
     assert ok.status_code == 200, ok.text
@@ -150,7 +171,8 @@ def test_torchscript_camera_model_matches_onnx(camera_server, camera_model, fram
     auth = {"Authorization": f"Bearer {API_TOKEN}"}
     manifest = json.loads((camera_model / "manifest.json").read_text())
     info = httpx.get(camera_server.url + "/v1/model").json()
-    assert info["backend"] == "ts" and info["modality"] == "camera"
+    assert info["backend"] == "ts"
+    assert info["modality"] == "camera"
     with_points = post(camera_server.url, parts_of(frames[6]), {"score_threshold": 0}, headers=auth)
     without = post(camera_server.url, parts_of(frames[6], drop=("points",)), {"score_threshold": 0}, headers=auth)
     assert with_points.status_code == without.status_code == 200, (with_points.text, without.text)
@@ -160,4 +182,5 @@ def test_torchscript_camera_model_matches_onnx(camera_server, camera_model, fram
     assert same_elements(without.json()["elements"], want)
     nan_points = np.full((3, 5), np.nan, np.float32).tobytes()
     r = post(camera_server.url, parts_of(frames[6], replace={"points": nan_points}), headers=auth)
-    assert r.status_code == 422 and error_of(r)["field"] == "points"
+    assert r.status_code == 422
+    assert error_of(r)["field"] == "points"

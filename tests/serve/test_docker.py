@@ -24,7 +24,6 @@ import pytest
 
 from tests.serve.support import REPO, Server, free_port, parts_of
 
-
 DOCKERFILE = REPO / "Dockerfile"
 TORCH_INDEX = "https://download.pytorch.org/whl/cpu"
 STEP_TIMEOUT_S = 240
@@ -58,14 +57,22 @@ def env_of(args: str) -> dict:
     return dict(tok.split("=", 1) for tok in shlex.split(args))
 
 
+def _name(req: str) -> str:
+    return re.split(r"[<>=!~;\[ ]", req, maxsplit=1)[0].strip().lower().replace("_", "-")
+
+
 def pinned_requirements() -> dict[str, str]:
+    """The constraints.txt pin of every requirement of the image (the package and its [serve] extra)."""
     py = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     pins = {}
-    for req in py["dependencies"] + py["optional-dependencies"]["serve"]:
-        name, _, version = req.partition("==")
-        assert version, f"{req} is not pinned"
-        pins[name.strip().lower().replace("_", "-")] = version.strip()
-    return pins
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        name, _, version = line.split("#")[0].strip().partition("==")
+        if name:
+            pins[_name(name)] = version.strip()
+    reqs = [_name(r) for r in py["dependencies"] + py["optional-dependencies"]["serve"]]
+    missing = [r for r in reqs if r not in pins]
+    assert not missing, f"not pinned in constraints.txt: {missing}"
+    return {r: pins[r] for r in reqs}
 
 
 def test_dockerfile_shape():
@@ -73,13 +80,17 @@ def test_dockerfile_shape():
     kinds = [k for k, _ in ins]
     assert ins[0] == ("FROM", "python:3.11-slim")
     user = [a for k, a in ins if k == "USER"]
-    assert user and user[-1] not in ("root", "0"), "the image must not run as root"
+    assert user, "the image must not run as root"
+    assert user[-1] not in ("root", "0"), "the image must not run as root"
     assert kinds.index("USER") < kinds.index("CMD")
-    health = [a for k, a in ins if k == "HEALTHCHECK"][0]
-    assert "CMD" in health and "serve.healthcheck" in health
+    health = next(a for k, a in ins if k == "HEALTHCHECK")
+    assert "CMD" in health
+    assert "serve.healthcheck" in health
     runs = [a for k, a in ins if k == "RUN"]
-    torch_step = [r for r in runs if "torch==" in r]
-    assert len(torch_step) == 1 and f"--index-url {TORCH_INDEX}" in torch_step[0] and "torch==2.13.0" in torch_step[0]
+    torch_step = [r for r in runs if "torch" in shlex.split(r)]
+    assert len(torch_step) == 1
+    assert f"--index-url {TORCH_INDEX}" in torch_step[0]
+    assert all("-c constraints.txt" in r for r in runs if "pip install" in r)  # the one list of exact pins
     assert runs.index(torch_step[0]) < next(i for i, r in enumerate(runs) if ".[serve]" in r)
     env = {}
     for k, a in ins:
@@ -87,7 +98,9 @@ def test_dockerfile_shape():
             env.update(env_of(a))
     assert env["ADMAP_MODEL_DIR"] == "/models/admap"
     ignore = (REPO / ".dockerignore").read_text().split()
-    assert "*" in ignore and "!serve/" in ignore and "!admap/" in ignore
+    assert "*" in ignore
+    assert "!serve/" in ignore
+    assert "!admap/" in ignore
 
 
 def _replay_env(venv: Path) -> dict:
@@ -127,14 +140,13 @@ def test_dockerfile_replay(fusion_model, frames, tmp_path):
             if argv[0] in ("useradd", "groupadd", "chown", "mkdir"):
                 continue
             assert argv[:3] == ["python", "-m", "pip"] or argv[0] == "python", argv
-            argv = [str(venv / "bin" / "python")] + argv[1:]
+            argv = [str(venv / "bin" / "python"), *argv[1:]]
             if TORCH_INDEX in argv:
                 # this machine's CPU wheel instead of the PyTorch index; "+cpu" so that no
                 # other index can ever hand over a CUDA build
                 i = argv.index("--index-url")
                 del argv[i:i + 2]
-                argv = [a.replace("torch==2.13.0", "torch==2.13.0+cpu") if a.startswith("torch==") else a
-                        for a in argv]
+                argv = [f"torch=={pinned_requirements()['torch']}+cpu" if a == "torch" else a for a in argv]
             t0 = time.monotonic()
             run = subprocess.run(argv, cwd=ctx, env=env, capture_output=True, text=True, timeout=STEP_TIMEOUT_S)
             assert run.returncode == 0, (argv, run.stdout[-3000:], run.stderr[-3000:])
@@ -144,7 +156,7 @@ def test_dockerfile_replay(fusion_model, frames, tmp_path):
     installed = {p["name"].lower().replace("_", "-"): p["version"] for p in json.loads(freeze)}
     for name, version in pinned_requirements().items():
         assert installed.get(name, "").split("+")[0] == version, (name, installed.get(name), version)
-    assert installed["torch"] == "2.13.0+cpu"
+    assert installed["torch"] == pinned_requirements()["torch"] + "+cpu"
     port = free_port()
     docker_env.pop("PIP_NO_CACHE_DIR", None)
     run_env = {**env, **docker_env, "ADMAP_MODEL_DIR": str(fusion_model), "ADMAP_HOST": "127.0.0.1",
@@ -155,19 +167,20 @@ def test_dockerfile_replay(fusion_model, frames, tmp_path):
     workdir.mkdir()
     log = tmp_path / "server.log"
     # from a folder without sources: the installed package alone must serve
-    srv = Server([str(venv / "bin" / "python")] + cmd[1:], run_env, log, port, cwd=workdir)
+    srv = Server([str(venv / "bin" / "python"), *cmd[1:]], run_env, log, port, cwd=workdir)
     try:
         srv.wait_ready(120)
-        health = [a for k, a in ins if k == "HEALTHCHECK"][0]
+        health = next(a for k, a in ins if k == "HEALTHCHECK")
         hc = exec_form(health[health.index("CMD") + 3:].strip())
-        probe = subprocess.run([str(venv / "bin" / "python")] + hc[1:], cwd=workdir, env=run_env,
+        probe = subprocess.run([str(venv / "bin" / "python"), *hc[1:]], cwd=workdir, env=run_env,
                                capture_output=True, text=True, timeout=30)
         assert probe.returncode == 0, probe.stderr
         assert httpx.get(srv.url + "/healthz", timeout=10).json() == {"status": "alive"}
         r = httpx.post(srv.url + "/predict", files=parts_of(frames[0]), params={"score_threshold": 0}, timeout=60)
-        assert r.status_code == 200 and r.json()["num_elements"] > 0, r.text[:300]
+        assert r.status_code == 200, r.text[:300]
+        assert r.json()["num_elements"] > 0, r.text[:300]
     finally:
         srv.stop()
-    down = subprocess.run([str(venv / "bin" / "python")] + hc[1:], cwd=workdir, env=run_env,
+    down = subprocess.run([str(venv / "bin" / "python"), *hc[1:]], cwd=workdir, env=run_env,
                           capture_output=True, text=True, timeout=30)
     assert down.returncode == 1

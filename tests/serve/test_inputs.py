@@ -14,7 +14,6 @@ import pytest
 
 from tests.serve.support import FUSION_LIMITS, calibration_of, error_of, parts_of, post
 
-
 MAX_BODY = FUSION_LIMITS["ADMAP_MAX_BODY_BYTES"]
 MAX_POINTS = FUSION_LIMITS["ADMAP_MAX_POINTS"]
 
@@ -41,6 +40,19 @@ def _points(files, edit) -> bytes:
 
 def _png(h, w) -> bytes:
     return cv2.imencode(".png", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+
+
+def _end_markers_in_scan(jpg: bytes) -> bytes:
+    """A real JPEG with end-of-image markers (FF D9) written over its scan data at 30 % and
+    60 % (OpenCV decodes it, with the rest of the image grey)."""
+    sos = jpg.index(b"\xff\xda")
+    start = sos + 2 + int.from_bytes(jpg[sos + 2:sos + 4], "big")
+    out = bytearray(jpg)
+    for frac in (0.3, 0.6):
+        i = start + int((len(jpg) - 2 - start) * frac)
+        out[i:i + 2] = b"\xff\xd9"
+    assert cv2.imdecode(np.frombuffer(bytes(out), np.uint8), cv2.IMREAD_COLOR) is not None
+    return bytes(out)
 
 
 def _raw_multipart(chunks: list[bytes]) -> dict:
@@ -86,6 +98,11 @@ CASES = {
                           422, "CAM_FRONT", "undecodable_image"),
     "truncated_jpeg": (lambda f: {"files": parts_of(f, replace={"CAM_FRONT_LEFT": f["CAM_FRONT_LEFT.jpg"][:40_000]})},
                        422, "CAM_FRONT_LEFT", "invalid_field"),
+    "jpeg_end_markers_in_scan": (lambda f: {"files": parts_of(f, replace={
+        "CAM_BACK_RIGHT": _end_markers_in_scan(f["CAM_BACK_RIGHT.jpg"])})}, 422, "CAM_BACK_RIGHT", "invalid_field"),
+    "jpeg_truncated_in_scan": (lambda f: {"files": parts_of(f, replace={
+        "CAM_BACK_LEFT": f["CAM_BACK_LEFT.jpg"][: len(f["CAM_BACK_LEFT.jpg"]) * 2 // 3]})},
+        422, "CAM_BACK_LEFT", "invalid_field"),
     "gif_image": (lambda f: {"files": parts_of(f, replace={"CAM_BACK": b"GIF89a" + b"\0" * 100})},
                   422, "CAM_BACK", "undecodable_image"),
     "image_content_type_text": (lambda f: {"files": parts_of(f, replace={
@@ -136,6 +153,12 @@ CASES = {
         "points": _points(f, lambda p: (p.__setitem__((7, 2), np.nan), p)[1])})}, 422, "points", "invalid_field"),
     "points_inf": (lambda f: {"files": parts_of(f, replace={
         "points": _points(f, lambda p: (p.__setitem__((0, 0), -np.inf), p)[1])})}, 422, "points", "invalid_field"),
+    # finite, but the model's float32 arithmetic overflows on it: was a 500 (OutputError: NaN or inf)
+    "points_intensity_3e38": (lambda f: {"files": parts_of(f, replace={
+        "points": _points(f, lambda p: (p.__setitem__((slice(None), 3), 3e38), p)[1])})},
+        422, "points", "invalid_field"),
+    "camera_translation_1e30": (lambda f: {"files": parts_of(f, replace={"calibration": _cal(
+        f, _set(["cameras", "CAM_BACK", "camera2ego", 0, 3], 1e30))})}, 422, "calibration.cameras", "invalid_field"),
     "points_over_limit": (lambda f: {"files": parts_of(f, replace={"points": b"\0" * 20 * (MAX_POINTS + 1)})},
                           413, "points", None),
     "points_content_type": (lambda f: {"files": parts_of(f, replace={
@@ -196,6 +219,28 @@ def test_bad_input_is_a_4xx_naming_the_field(fusion_server, frames, baseline, ca
     assert fusion_server.alive()
 
 
+@pytest.mark.parametrize(("case", "words"), [("jpeg_end_markers_in_scan", "end-of-image marker at byte"),
+                                             ("jpeg_truncated_in_scan", "truncated")])
+def test_corrupt_jpeg_is_refused_saying_why(fusion_server, frames, case, words):
+    r = post(fusion_server.url, **CASES[case][0](frames[0]))
+    assert r.status_code == 422, r.text
+    assert words in error_of(r)["message"], r.json()
+
+
+def test_points_at_the_value_bound_are_answered(fusion_server, frames):
+    """Intensity and time lag of every point at the largest accepted value: a finite answer."""
+    from admap.structures.specs import MAX_ABS
+
+    big = _points(frames[0], lambda p: (p.__setitem__((slice(None), slice(3, 5)), MAX_ABS["points"]), p)[1])
+    r = post(fusion_server.url, parts_of(frames[0], replace={"points": big}), {"score_threshold": 0})
+    assert r.status_code == 200, r.text
+    assert all(math.isfinite(e["score"]) for e in r.json()["elements"])
+    over = _points(frames[0], lambda p: (p.__setitem__((3, 3), np.float32(MAX_ABS["points"] * 1.01)), p)[1])
+    r = post(fusion_server.url, parts_of(frames[0], replace={"points": over}))
+    assert r.status_code == 422, r.text
+    assert "column 3 (intensity)" in error_of(r)["message"], r.text
+
+
 def test_get_predict_is_405_json(fusion_server):
     import httpx
 
@@ -211,7 +256,8 @@ def test_empty_cloud_is_answered_as_no_lidar(fusion_server, frames):
     empty = post(fusion_server.url, parts_of(f, replace={"points": b""}), {"score_threshold": 0})
     assert empty.status_code == 200, empty.text
     body = empty.json()
-    assert body["num_points"] == 0 and any("empty point cloud" in w for w in body["warnings"])
+    assert body["num_points"] == 0
+    assert any("empty point cloud" in w for w in body["warnings"])
     far = np.zeros((50, 5), np.float32)
     far[:, 0] = 500.0
     outside = post(fusion_server.url, parts_of(f, replace={"points": far.tobytes()}), {"score_threshold": 0})
@@ -224,7 +270,8 @@ def test_single_point_cloud(fusion_server, frames):
     one = np.array([[1.0, 2.0, 0.5, 10.0, 0.0]], np.float32)
     r = post(fusion_server.url, parts_of(frames[1], replace={"points": one.tobytes()}), {"score_threshold": 0})
     assert r.status_code == 200, r.text
-    assert r.json()["num_points"] == 1 and r.json()["num_elements"] > 0
+    assert r.json()["num_points"] == 1
+    assert r.json()["num_elements"] > 0
 
 
 def test_exif_rotation_is_ignored(fusion_server, frames, baseline):

@@ -1,21 +1,20 @@
 """Load: concurrent clients get their own frame's answer; a full queue answers 503 + Retry-After.
 
 Concurrency is made certain rather than hoped for: a :class:`HeldRequest` sends all of a frame
-but its last bytes over a raw socket, so the server has admitted it (``/readyz`` counts it in
-``in_flight``) and cannot finish it until :meth:`HeldRequest.release`. Holding frames that way
-fills the queue, or puts several frames in flight together, whatever the thread scheduling.
+but its last bytes over a raw socket, so the server is receiving it (``/readyz`` counts it in
+``uploading``; an upload holds no queue slot) and cannot finish it until
+:meth:`HeldRequest.release`. Releasing held frames together completes their bodies in the same
+instant, so they all compete for the queue at once, whatever the thread scheduling.
 """
 from __future__ import annotations
 
 import json
 import socket
-import threading
 import time
 
 import httpx
 
 from tests.serve.support import API_TOKEN, parts_of, post, same_elements
-
 
 CLIENTS = 8
 REQUEST_TIMEOUT_S = 120
@@ -51,37 +50,18 @@ class HeldRequest:
         return int(lines[0].split()[1]), headers, json.loads(body)
 
 
-def wait_in_flight(url: str, n: int, timeout: float = 30) -> dict:
-    """/readyz once it counts ``n`` frames in flight (it answers 503 while the queue is full)."""
+def wait_uploading(url: str, n: int, timeout: float = 30) -> dict:
+    """/readyz once it counts ``n`` requests receiving their body (uploads hold no queue slot,
+    so it answers 200 meanwhile)."""
     deadline = time.monotonic() + timeout
     while True:
         r = httpx.get(url + "/readyz", timeout=10)
-        if r.json()["in_flight"] == n:
+        if r.json()["uploading"] == n:
+            assert r.status_code == 200, r.json()
+            assert r.json()["in_flight"] == 0, r.json()
             return r
-        assert time.monotonic() < deadline, f"never {n} frames in flight: {r.json()}"
+        assert time.monotonic() < deadline, f"never {n} uploads at once: {r.json()}"
         time.sleep(0.02)
-
-
-def _burst(url: str, bodies: list, headers=None) -> list:
-    """One request per body, all released at once; (status, headers, json) per request."""
-    results = [None] * len(bodies)
-    barrier = threading.Barrier(len(bodies))
-
-    def client(i):
-        barrier.wait(timeout=30)
-        try:
-            r = post(url, bodies[i], {"score_threshold": 0}, timeout=REQUEST_TIMEOUT_S, headers=headers)
-            results[i] = (r.status_code, r.headers, r.json())
-        except Exception as exc:  # noqa: BLE001 - recorded and asserted on below
-            results[i] = (None, {}, repr(exc))
-
-    threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(len(bodies))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(REQUEST_TIMEOUT_S + 30)
-    assert not any(t.is_alive() for t in threads), "a client hung"
-    return results
 
 
 def test_eight_concurrent_clients_get_their_own_answers(fusion_server, frames):
@@ -98,7 +78,7 @@ def test_eight_concurrent_clients_get_their_own_answers(fusion_server, frames):
     t0 = time.monotonic()
     held = [HeldRequest(fusion_server.port, parts_of(f), {"score_threshold": 0}) for f in frames[:CLIENTS]]
     try:
-        wait_in_flight(fusion_server.url, CLIENTS)   # all eight admitted: served side by side
+        wait_uploading(fusion_server.url, CLIENTS)   # all eight nearly sent: released together
     finally:
         for h in held:
             h.release()
@@ -110,35 +90,43 @@ def test_eight_concurrent_clients_get_their_own_answers(fusion_server, frames):
         assert body["model_id"] == serial[i]["model_id"]
     timing = [body["timing_ms"] for _, _, body in results]
     assert all(t["queue"] >= 0 for t in timing)
-    # One inference thread, and no frame could reach it before the release: the last answer
-    # waited for all eight inferences (rounded to 0.01 ms each).
+    # One inference thread, and no frame could reach it before the release (all eight were
+    # receiving before it): the last answer waited for all eight inferences (rounded to 0.01 ms each).
     assert max(t["total"] for t in timing) >= sum(t["inference"] for t in timing) - 0.1, timing
     assert wall < REQUEST_TIMEOUT_S
     assert fusion_server.alive()
 
 
 def test_full_queue_answers_503_with_retry_after(camera_server, frames):
-    """ADMAP_MAX_QUEUE=1: while a held frame has the only slot, /readyz says not ready and every
-    request of a burst of 6 gets 503 + Retry-After at once; the held frame is then answered."""
+    """ADMAP_MAX_QUEUE=1: eight held frames complete their bodies in the same instant; the first
+    takes the only slot and the others, checked while it runs, get 503 + Retry-After (a JSON
+    error naming the server); afterwards the server answers as before."""
     auth = {"Authorization": f"Bearer {API_TOKEN}"}
     serial = post(camera_server.url, parts_of(frames[3]), {"score_threshold": 0}, headers=auth)
     assert serial.status_code == 200, serial.text
-    held = HeldRequest(camera_server.port, parts_of(frames[3]), {"score_threshold": 0}, auth)
+    held = [HeldRequest(camera_server.port, parts_of(frames[3]), {"score_threshold": 0}, auth) for _ in range(CLIENTS)]
     try:
-        full = wait_in_flight(camera_server.url, 1)
-        results = _burst(camera_server.url, [parts_of(frames[3]) for _ in range(6)], headers=auth)
+        wait_uploading(camera_server.url, CLIENTS)
     finally:
-        held.release()
-    assert full.status_code == 503 and full.json()["ready"] is False and full.json()["max_queue"] == 1
-    assert [s for s, _, _ in results] == [503] * 6, results
-    for _, headers, body in results:
-        assert headers["retry-after"] == "2"
-        assert body["error"]["code"] == "overloaded" and body["error"]["field"] == "server"
-    status, _, body = held.response()
-    assert status == 200, body
-    assert same_elements(body["elements"], serial.json()["elements"])
+        for h in held:
+            h.release()
+    results = [h.response() for h in held]
+    statuses = [status for status, _, _ in results]
+    assert set(statuses) <= {200, 503}, statuses
+    assert statuses.count(200) >= 1, statuses
+    assert statuses.count(503) >= 1, statuses
+    for status, headers, body in results:
+        if status == 503:
+            assert headers["retry-after"] == "2"
+            assert body["error"]["code"] == "overloaded"
+            assert body["error"]["field"] == "server"
+            assert "queue is full" in body["error"]["message"]
+        else:
+            assert same_elements(body["elements"], serial.json()["elements"])
     again = post(camera_server.url, parts_of(frames[3]), {"score_threshold": 0}, headers=auth)
     assert again.status_code == 200
     assert same_elements(again.json()["elements"], serial.json()["elements"])
     ready = httpx.get(camera_server.url + "/readyz", timeout=10)
-    assert ready.status_code == 200 and ready.json()["in_flight"] == 0
+    assert ready.status_code == 200
+    assert ready.json()["in_flight"] == 0
+    assert ready.json()["uploading"] == 0

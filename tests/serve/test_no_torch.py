@@ -15,18 +15,18 @@ IMPORT_AND_PREPARE = """
 import sys
 import numpy as np
 import serve.app, serve.predictor
-from admap.config.presets import get_config
+from admap.config.resolve import resolve_config
 from admap.data.synthetic import generate_frame
 from admap.deploy.frame_inputs import frame_inputs
-from admap.deploy.specs import InputError, validate_arrays
+from admap.structures.specs import InputError, validate_arrays
 for name in ("tiny_fusion", "tiny_camera"):
-    fi = frame_inputs(generate_frame(0), get_config(name))
+    fi = frame_inputs(generate_frame(0), resolve_config(name))
     assert fi.arrays["img"].shape[:2] == (1, 6), fi.arrays["img"].shape
 arrays = dict(fi.arrays)
 arrays["camera2ego"] = arrays["camera2ego"].copy()
 arrays["camera2ego"][0, 3, :3, :3] *= 2
 try:
-    validate_arrays(get_config("tiny_camera"), arrays)
+    validate_arrays(resolve_config("tiny_camera"), arrays)
     raise SystemExit("a non-rigid camera2ego passed")
 except InputError as exc:
     assert exc.field == "camera2ego", exc
@@ -56,5 +56,6 @@ def test_ort_server_loads_no_torch(fusion_server, frames):
     cal["cameras"]["CAM_FRONT"]["camera2ego"] = [[2, 0, 0, 0], [0, 2, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]
     bad = post(fusion_server.url, parts_of(frames[2], replace={
         "calibration": ("calibration.json", json.dumps(cal).encode(), "application/json")}))
-    assert bad.status_code == 422 and error_of(bad)["field"] == "calibration.cameras.CAM_FRONT.camera2ego"
+    assert bad.status_code == 422
+    assert error_of(bad)["field"] == "calibration.cameras.CAM_FRONT.camera2ego"
     assert _torch_libraries(fusion_server.proc.pid) == []

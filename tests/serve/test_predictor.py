@@ -15,7 +15,6 @@ from serve.predictor import Predictor
 from serve.settings import Settings
 
 
-
 @pytest.fixture(scope="module")
 def predictor(fusion_model) -> Predictor:
     # one thread: answers are compared bit for bit
@@ -35,7 +34,8 @@ def test_inputs_are_admap_preprocess_with_manifest_recipe(predictor, frames):
                       cfg["img_mean"], cfg["img_std"])
     assert sorted(got) == sorted(want)
     for k in want:
-        assert got[k].dtype == np.float32 and got[k].shape == want[k].shape, k
+        assert got[k].dtype == np.float32, k
+        assert got[k].shape == want[k].shape, k
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     spec = {s["name"]: s["shape"] for s in predictor.manifest["inputs"]}
     for k, shape in spec.items():
@@ -104,10 +104,12 @@ def test_empty_cloud_equals_no_points(predictor, frames):
     files = _files(frames[1])
     files["points.bin"] = b""
     prepared = predictor.prepare(files)
-    assert prepared.num_points == 0 and prepared.warnings
+    assert prepared.num_points == 0
+    assert prepared.warnings
     pts = prepared.inputs["points"]
     lo, hi = np.asarray(predictor.cfg.lidar_range[:3]), np.asarray(predictor.cfg.lidar_range[3:])
-    assert len(pts) >= 2 and ((pts[:, :3] < lo) | (pts[:, :3] > hi)).any(axis=1).all()
+    assert len(pts) >= 2
+    assert ((pts[:, :3] < lo) | (pts[:, :3] > hi)).any(axis=1).all()
     got, _ = predictor.infer(prepared.inputs)
     raw = dict(prepared.inputs, points=np.zeros((0, predictor.cfg.lidar_in_channels), np.float32))
     want = predictor.backend.run(raw)
@@ -125,7 +127,8 @@ def test_elements_threshold_sort_and_checks(predictor):
     assert [e["score"] for e in els] == sorted((float(s) for s in scores[0] if s >= 0.5), reverse=True)
     for e in els:
         i = int(np.flatnonzero(scores[0] == np.float32(e["score"]))[0])
-        assert e["label"] == labels[0, i] and e["class"] == predictor.class_names[labels[0, i]]
+        assert e["label"] == labels[0, i]
+        assert e["class"] == predictor.class_names[labels[0, i]]
         np.testing.assert_allclose(e["points"], pts[0, i], atol=1e-4)
     assert predictor.elements({"scores": scores, "labels": labels, "pts": pts}, 1.0) == [
         e for e in els if e["score"] >= 1.0]

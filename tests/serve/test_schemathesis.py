@@ -54,9 +54,13 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
-from schemathesis.specs.openapi.checks import (content_type_conformance, negative_data_rejection,
-                                               response_headers_conformance, response_schema_conformance,
-                                               status_code_conformance)
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    negative_data_rejection,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
 
 from serve.predictor import CALIBRATION_PART, POINTS_PART
 from tests.serve.support import FUSION_LIMITS, free_port, running, serve_cmd, server_env
@@ -141,10 +145,11 @@ def error_names_the_field(ctx, response, case) -> None:
     assert response.headers.get("content-type", [""])[0].startswith("application/json"), \
         f"{status} is not JSON: {response.headers.get('content-type')}"
     body = response.json()
-    assert isinstance(body, dict) and set(body) == {"error"}, f"{status} body is not {{'error': ...}}: {body!r}"
+    assert isinstance(body, dict), f"{status} body is not {{'error': ...}}: {body!r}"
+    assert set(body) == {"error"}, f"{status} body is not {{'error': ...}}: {body!r}"
     err = body["error"]
-    assert isinstance(err, dict) and {"code", "field", "message"} <= set(err) <= {"code", "field", "message",
-                                                                                   "expected"}, err
+    assert isinstance(err, dict), err
+    assert {"code", "field", "message"} <= set(err) <= {"code", "field", "message", "expected"}, err
     assert all(isinstance(err[k], str) and err[k] for k in ("code", "field", "message")), err
     field = err["field"]
     if status in NON_FIELD_ERRORS:
@@ -309,10 +314,10 @@ def _numbers(node, path=()):
     """Paths of the numbers in a JSON value."""
     if isinstance(node, dict):
         for k, v in node.items():
-            yield from _numbers(v, path + (k,))
+            yield from _numbers(v, (*path, k))
     elif isinstance(node, list):
         for i, v in enumerate(node):
-            yield from _numbers(v, path + (i,))
+            yield from _numbers(v, (*path, i))
     elif isinstance(node, (int, float)) and not isinstance(node, bool):
         yield path
 
@@ -366,5 +371,6 @@ def test_server_after_fuzzing(fuzz_server, fuzz_stats):
     ready = httpx.get(fuzz_server.url + "/readyz", timeout=10)
     assert ready.status_code == 200, ready.text
     ok = sum(n for key, n in fuzz_stats.outcomes.items() if key[0] == "POST /predict" and key[3] == 200)
-    assert ready.json()["in_flight"] == 0 and ready.json()["served"] == ok, (ready.json(), ok)
+    assert ready.json()["in_flight"] == 0, (ready.json(), ok)
+    assert ready.json()["served"] == ok, (ready.json(), ok)
     assert ok > 0, "no fuzzed frame got through to the model: the fuzzing only saw the door"

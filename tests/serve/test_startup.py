@@ -16,20 +16,13 @@ import pytest
 
 from tests.serve.support import REPO, free_port, server_env
 
-
 START_TIMEOUT_S = 90
 
 
-def _linked_copy(src: Path, dst: Path) -> Path:
-    """The model directory with every file symlinked except manifest.json (copied)."""
-    for f in src.rglob("*"):
-        if f.is_file():
-            target = dst / f.relative_to(src)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if f.name == "manifest.json":
-                shutil.copy(f, target)
-            else:
-                target.symlink_to(f.resolve())
+def _model_copy(src: Path, dst: Path) -> Path:
+    """A copy of the model directory to break (a symlinked file would itself be refused: it
+    resolves outside the directory)."""
+    shutil.copytree(src, dst)
     return dst
 
 
@@ -65,7 +58,8 @@ def _unlisted_hash(d: Path):
 
 
 def _rehashed_garbage(d: Path):
-    """A corrupt graph whose manifest was re-hashed to match: the hash check passes, the loader fails."""
+    """A corrupt graph whose manifest was re-hashed to match: the hash check passes, reading the
+    graph's header (its inputs, outputs and bound fields) fails."""
     import hashlib
 
     onnx = d / "1" / "model.onnx"
@@ -77,7 +71,7 @@ def _rehashed_garbage(d: Path):
 
 
 BROKEN = {
-    "unloadable_graph": (_rehashed_garbage, "cannot load 1/model.onnx with backend 'ort'"),
+    "unloadable_graph": (_rehashed_garbage, "1/model.onnx is not a readable ONNX model"),
     "tampered_file": (_tamper, "config.pbtxt does not match its sha256"),
     "missing_file": (_drop_ts, "model.ts listed in the manifest is missing"),
     "no_manifest": (_no_manifest, "no manifest.json"),
@@ -115,24 +109,26 @@ def _main(argv, capsys, monkeypatch, env=None) -> tuple[int, str]:
 @pytest.mark.parametrize("case", list(BROKEN))
 def test_broken_model_dir_is_refused(fusion_model, tmp_path, case, capsys, monkeypatch):
     edit, message = BROKEN[case]
-    d = _linked_copy(fusion_model, tmp_path / "model")
+    d = _model_copy(fusion_model, tmp_path / "model")
     edit(d)
     code, line = _main(["--model", str(d), "--port", str(free_port())], capsys, monkeypatch)
     assert code == 2
-    assert line.startswith("admap serve: error: ") and message in line, line
+    assert line.startswith("admap serve: error: "), line
+    assert message in line, line
 
 
 def test_refusal_as_a_process(fusion_model, tmp_path):
-    d = _linked_copy(fusion_model, tmp_path / "model")
+    d = _model_copy(fusion_model, tmp_path / "model")
     _tamper(d)
     run = _run([sys.executable, "-m", "serve", "--model", str(d), "--port", str(free_port())], server_env())
     assert run.returncode == 2, (run.returncode, run.stdout, run.stderr)
     line = _one_line(run)
-    assert line.startswith("admap serve: error: ") and "config.pbtxt does not match its sha256" in line, line
+    assert line.startswith("admap serve: error: "), line
+    assert "config.pbtxt does not match its sha256" in line, line
 
 
 def test_factory_refuses_too(fusion_model, tmp_path):
-    d = _linked_copy(fusion_model, tmp_path / "model")
+    d = _model_copy(fusion_model, tmp_path / "model")
     _tamper(d)
     env = server_env(ADMAP_MODEL_DIR=d)
     run = _run([sys.executable, "-m", "uvicorn", "serve.app:create_app", "--factory", "--port", str(free_port())], env)
@@ -141,23 +137,30 @@ def test_factory_refuses_too(fusion_model, tmp_path):
     assert "Uvicorn running" not in run.stderr
 
 
-@pytest.mark.parametrize("env, cli, message", [
+@pytest.mark.parametrize(("env", "cli", "message"), [
     ({}, [], "no model directory"),
     ({"ADMAP_MAX_QUEUE": "0"}, ["--model", "x"], "ADMAP_MAX_QUEUE must be >= 1"),
     ({"ADMAP_MAX_POINTS": "lots"}, ["--model", "x"], "ADMAP_MAX_POINTS='lots' is not a number"),
     ({"ADMAP_API_TOKEN": ""}, ["--model", "x"], "ADMAP_API_TOKEN is set but empty"),
     ({}, ["--model", "x", "--score-threshold", "2"], "ADMAP_SCORE_THRESHOLD must be in [0, 1]"),
+    ({"ADMAP_HEADER_TIMEOUT_S": "0"}, ["--model", "x"], "ADMAP_HEADER_TIMEOUT_S must be > 0"),
+    ({}, ["--model", "x", "--body-timeout-s", "inf"], "ADMAP_BODY_TIMEOUT_S must be > 0"),
+    ({"ADMAP_MAX_REQUESTS": "4"}, ["--model", "x"], "ADMAP_MAX_REQUESTS (4) must be >= ADMAP_MAX_QUEUE (8)"),
+    ({}, ["--model", "x", "--max-connections", "0"], "ADMAP_MAX_CONNECTIONS must be >= 1"),
 ])
 def test_bad_settings_are_refused(env, cli, message, capsys, monkeypatch):
     code, line = _main(cli, capsys, monkeypatch, env)
-    assert code == 2 and message in line, line
+    assert code == 2, line
+    assert message in line, line
 
 
 def test_bad_settings_as_a_process():
     run = _run([sys.executable, "-m", "serve", "--model", "x"], server_env(ADMAP_MAX_QUEUE="0"))
-    assert run.returncode == 2 and "ADMAP_MAX_QUEUE must be >= 1" in _one_line(run)
+    assert run.returncode == 2
+    assert "ADMAP_MAX_QUEUE must be >= 1" in _one_line(run)
 
 
 def test_nonexistent_model_dir(tmp_path, capsys, monkeypatch):
     code, line = _main(["--model", str(tmp_path / "nope")], capsys, monkeypatch)
-    assert code == 2 and "model directory not found" in line
+    assert code == 2
+    assert "model directory not found" in line

@@ -5,8 +5,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from admap.training.losses import (BEV_SEG_POS_WEIGHT, BEV_SEG_WEIGHT, DEPTH_LOSS_WEIGHT, PV_SEG_POS_WEIGHT,
-                                   PV_SEG_WEIGHT, bev_seg_loss, depth_loss, pv_seg_loss, seg_loss)
+from admap.training.losses import (
+    BEV_SEG_POS_WEIGHT,
+    BEV_SEG_WEIGHT,
+    DEPTH_LOSS_WEIGHT,
+    PV_SEG_POS_WEIGHT,
+    PV_SEG_WEIGHT,
+    bev_seg_loss,
+    depth_loss,
+    pv_seg_loss,
+    seg_loss,
+)
 
 
 def test_official_constants():
@@ -104,17 +113,20 @@ def test_depth_loss_gradient_flows():
     logits.requires_grad_(True)
     depth_loss(logits.softmax(dim=2), target).backward()
     g = logits.grad
-    assert torch.isfinite(g).all() and g.abs().sum() > 0
+    assert torch.isfinite(g).all()
+    assert g.abs().sum() > 0
     # cells without a valid depth get no gradient
     invalid = (target < 0).unsqueeze(2).expand_as(g)
-    assert (g[invalid] == 0).all() and (g[~invalid] != 0).any()
+    assert (g[invalid] == 0).all()
+    assert (g[~invalid] != 0).any()
 
 
 def test_depth_loss_without_valid_cells_is_zero_and_differentiable():
     logits, target = random_depth(seed=2)
     logits.requires_grad_(True)
     loss = depth_loss(logits.softmax(dim=2), torch.full_like(target, -1))
-    assert float(loss.detach()) == 0.0 and loss.requires_grad
+    assert float(loss.detach()) == 0.0
+    assert loss.requires_grad
     loss.backward()
     assert (logits.grad == 0).all()
 

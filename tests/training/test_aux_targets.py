@@ -15,8 +15,17 @@ from admap.data.frame import MapElement
 from admap.data.preprocess import lidar2img, resized_size
 from admap.data.synthetic import generate_frame
 from admap.deploy.frame_inputs import camera_scale, frame_inputs
-from admap.training.aux_targets import (bev_pixels, bev_seg_mask, depth_bins, depth_map, depth_targets, num_depth_bins,
-                                        pv_seg_mask, repeat_targets, resample_line)
+from admap.training.aux_targets import (
+    bev_pixels,
+    bev_seg_mask,
+    depth_bins,
+    depth_map,
+    depth_targets,
+    num_depth_bins,
+    pv_seg_mask,
+    repeat_targets,
+    resample_line,
+)
 from admap.training.matching import hungarian_match
 from admap.training.targets import build_targets
 
@@ -47,7 +56,8 @@ def test_bev_horizontal_line_lands_on_expected_rows():
     # y = 3.1 m -> row trunc(3.1 * 200/60 + 100) = 110; x = -6.1 / 6.1 -> cols 29 / 70
     el = MapElement("divider", np.array([[-6.1, 3.1], [6.1, 3.1]]))
     m = bev_seg_mask([el], PC, BEV)
-    assert m.shape == (1, 200, 100) and m.dtype == torch.float32
+    assert m.shape == (1, 200, 100)
+    assert m.dtype == torch.float32
     assert set(np.unique(m.numpy())) == {0.0, 1.0}
     # cv2 thickness 3: a 5-row band with rounded ends around the centre row 110
     expected = set()
@@ -113,7 +123,8 @@ def test_pv_horizontal_line_on_expected_row():
     # x = -/+4.9: u = 260 -/+ 156.8 -> cols 3 .. 13
     el = MapElement("divider", np.array([[-4.9, 10.0], [4.9, 10.0]]))
     m = pv_seg_mask([el], PV_CAM, (256, 512))
-    assert m.shape == (1, 1, 8, 16) and m.dtype == torch.float32
+    assert m.shape == (1, 1, 8, 16)
+    assert m.dtype == torch.float32
     assert pixels(m[0, 0].numpy()) == {(5, c) for c in range(3, 14)}
     # a 3-D element keeps its own z: z = -1.6 is the same, z = +1.6 goes up to row 2 (76.8 / 32)
     el3 = MapElement("divider", np.array([[-4.9, 10.0, -1.6], [4.9, 10.0, -1.6]]))
@@ -152,7 +163,9 @@ def test_pv_channels_cameras_and_shape():
     cams = np.concatenate([PV_CAM, back])
     m = pv_seg_mask([el], cams, (256, 512), num_seg_classes=3)
     assert m.shape == (2, 3, 8, 16)
-    assert m[0, 2].sum() == 11 and m[0, :2].sum() == 0 and m[1].sum() == 0
+    assert m[0, 2].sum() == 11
+    assert m[0, :2].sum() == 0
+    assert m[1].sum() == 0
     # (1, N, 4, 4) as lidar2img() returns is accepted
     assert torch.equal(pv_seg_mask([el], cams[None], (256, 512)), pv_seg_mask([el], cams, (256, 512)))
     # another stride scales the projection and the grid together
@@ -181,7 +194,8 @@ def test_depth_bins_rule():
 
 def test_point_straight_ahead_lands_in_its_cell_and_bin():
     t = depth_targets(pts((0.0, 10.0, 0.0)), DEPTH_CAM, (64, 128), DB)
-    assert t.shape == (1, 2, 4) and t.dtype == torch.int64
+    assert t.shape == (1, 2, 4)
+    assert t.dtype == torch.int64
     # pixel (u, v) = (64, 32) -> patch (1, 2); (10 - 0.5) / 0.5 = 19 -> column 19 - 1 = 18
     expected = torch.full((1, 2, 4), -1)
     expected[0, 1, 2] = 18
@@ -197,20 +211,23 @@ def test_points_behind_the_camera_are_dropped():
 def test_nearest_point_wins_per_pixel():
     far_first = pts((0.0, 20.0, 0.0), (0.0, 10.0, 0.0), (0.0, 30.0, 0.0))   # one ray, one pixel
     dm = depth_map(far_first, DEPTH_CAM, (64, 128), DB)
-    assert dm.shape == (1, 64, 128) and dm.dtype == torch.float32
-    assert float(dm[0, 32, 64]) == 10.0 and int((dm > 0).sum()) == 1
+    assert dm.shape == (1, 64, 128)
+    assert dm.dtype == torch.float32
+    assert float(dm[0, 32, 64]) == 10.0
+    assert int((dm > 0).sum()) == 1
 
 
 def test_min_depth_per_patch():
     # (0, 10, 0) -> pixel (32, 64), (1, 20, 0) -> u = 64 + 64/20 = 67.2 -> pixel (32, 67): one patch
     dm = depth_map(pts((1.0, 20.0, 0.0), (0.0, 10.0, 0.0)), DEPTH_CAM, (64, 128), DB)
-    assert float(dm[0, 32, 67]) == 20.0 and float(dm[0, 32, 64]) == 10.0
+    assert float(dm[0, 32, 67]) == 20.0
+    assert float(dm[0, 32, 64]) == 10.0
     assert int(depth_targets(pts((1.0, 20.0, 0.0), (0.0, 10.0, 0.0)), DEPTH_CAM, (64, 128), DB)[0, 1, 2]) == 18
     assert int(depth_targets(pts((1.0, 20.0, 0.0)), DEPTH_CAM, (64, 128), DB)[0, 1, 2]) == 38
 
 
 def test_depth_range_rounding_and_valid_region():
-    t = lambda p, **kw: depth_targets(pts(p), DEPTH_CAM, (64, 128), DB, **kw)  # noqa: E731
+    t = lambda p, **kw: depth_targets(pts(p), DEPTH_CAM, (64, 128), DB, **kw)
     assert int(t((0.0, 1.0, 0.0))[0, 1, 2]) == 0                 # d = dmin: first bin
     assert int(t((0.0, 34.99, 0.0))[0, 1, 2]) == 67              # last bin
     assert (t((0.0, 35.0, 0.0)) == -1).all()                     # d = dmax: out
@@ -230,7 +247,9 @@ def test_depth_targets_several_cameras_and_no_points():
     cams = np.concatenate([DEPTH_CAM, DEPTH_CAM @ np.diag([-1.0, -1.0, 1.0, 1.0])])
     t = depth_targets(pts((0.0, 10.0, 0.0), (0.0, -20.0, 0.0)), cams, (64, 128), DB)
     assert t.shape == (2, 2, 4)
-    assert int(t[0, 1, 2]) == 18 and int(t[1, 1, 2]) == 38 and int((t >= 0).sum()) == 2
+    assert int(t[0, 1, 2]) == 18
+    assert int(t[1, 1, 2]) == 38
+    assert int((t >= 0).sum()) == 2
     assert (depth_targets(np.zeros((0, 5), np.float32), cams, (64, 128), DB) == -1).all()
 
 
@@ -249,8 +268,10 @@ def test_repeat_targets_order_and_shapes():
     r = repeat_targets(t, 3)
     assert r.num_gt == 3 * g
     assert r.labels.tolist() == t.labels.tolist() * 3           # list repetition, not interleaved
-    assert r.points.shape == (3 * g, 20, 2) and r.perms.shape == (3 * g, kk, 20, 2)
-    assert r.perm_valid.shape == (3 * g, kk) and r.closed.shape == (3 * g,)
+    assert r.points.shape == (3 * g, 20, 2)
+    assert r.perms.shape == (3 * g, kk, 20, 2)
+    assert r.perm_valid.shape == (3 * g, kk)
+    assert r.closed.shape == (3 * g,)
     for j in range(3):
         rows = slice(j * g, (j + 1) * g)
         for name in ("labels", "points", "perms", "perm_valid", "closed"):
@@ -258,9 +279,10 @@ def test_repeat_targets_order_and_shapes():
     assert torch.equal(r.perms[:, 0], r.points)
     assert torch.equal(repeat_targets(t, 1).perms, t.perms)
     batch = repeat_targets([t, t], 2)
-    assert isinstance(batch, list) and [b.num_gt for b in batch] == [2 * g, 2 * g]
+    assert isinstance(batch, list)
+    assert [b.num_gt for b in batch] == [2 * g, 2 * g]
     for bad in (0, -1, 1.5, True):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=f"k must be a positive integer, got {bad!r}"):
             repeat_targets(t, bad)
     with pytest.raises(TypeError):
         repeat_targets({"labels": t.labels}, 2)
@@ -290,7 +312,8 @@ def synth():
 def test_synthetic_bev_mask_covers_gt(synth):
     cfg, frame, _, _ = synth
     m = bev_seg_mask(frame.gt, cfg.pc_range, (cfg.bev_h, cfg.bev_w))
-    assert m.shape == (1, cfg.bev_h, cfg.bev_w) and m.sum() > 0
+    assert m.shape == (1, cfg.bev_h, cfg.bev_w)
+    assert m.sum() > 0
     on = m[0].numpy() > 0
     drawn = set()
     for el in frame.gt:
@@ -340,9 +363,12 @@ def test_synthetic_depth_targets(synth):
     d = num_depth_bins(cfg.dbound)
     valid_hw = resized_size(cfg.source_image_size, cfg.image_scale)
     t = depth_targets(arrays["points"], l2i, (ph, pw), cfg.dbound, stride=s, valid_hw=valid_hw)
-    assert t.shape == (len(cfg.camera_names), ph // s, pw // s) and t.dtype == torch.int64
+    assert t.shape == (len(cfg.camera_names), ph // s, pw // s)
+    assert t.dtype == torch.int64
     valid = t >= 0
-    assert valid.any() and (t[valid] < d).all() and (t[~valid] == -1).all()
+    assert valid.any()
+    assert (t[valid] < d).all()
+    assert (t[~valid] == -1).all()
     for cam, name in enumerate(cfg.camera_names):
         scale = camera_scale(cfg, frame.images[name].shape[:2])
         proj = np.diag([scale, scale, 1.0, 1.0]) @ frame.lidar2image(name)

@@ -1,7 +1,7 @@
 """Training with MapTRv2's auxiliary losses on synthetic frames: every auxiliary loss falls.
 
 Each config trains a few dozen seeded steps on 2 synthetic frames (auxiliary GT from
-:func:`admap.training.train.aux_gt`, cached in ``tmp_path``); the mean of the first logged
+:func:`admap.training.aux_gt.aux_gt`, cached in ``tmp_path``); the mean of the first logged
 steps' values is compared with the mean of the last ones for the BEV / PV segmentation
 losses, the depth loss and the one-to-many set loss.
 """
@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from admap.config.presets import get_config
+from admap.config.resolve import resolve_config
 from admap.modeling.model import build_model
-from admap.training.train import AUX_ARRAYS, TrainConfig, load_samples, train
+from admap.training.loop import TrainConfig, train
+from admap.training.samples import AUX_ARRAYS, load_samples
 
 STEPS = 16
 WINDOW = 4
@@ -24,7 +25,7 @@ def one2many_total(rec):
 
 @pytest.fixture(scope="module", params=["tiny_admapv2", "tiny_maptrv2"])
 def run(request, tmp_path_factory):
-    cfg = get_config(request.param)
+    cfg = resolve_config(request.param)
     cache = tmp_path_factory.mktemp("cache")
     samples = load_samples(cfg, 0, range(2), cache_dir=cache, progress=False)
     model = build_model(cfg, seed=0)
@@ -48,8 +49,10 @@ def test_samples_carry_the_aux_gt(run):
     n = len(cfg.camera_names)
     assert s.aux["bev_seg"].shape == (1, cfg.seg_classes, cfg.bev_h, cfg.bev_w)
     assert s.aux["pv_seg"].shape == (1, n, cfg.seg_classes, fh, fw)
-    assert s.aux["depth"].shape == (1, n, fh, fw) and s.aux["depth"].dtype == torch.int64
-    assert 0 < float(s.aux["bev_seg"].mean()) < 1 and float(s.aux["pv_seg"].max()) == 1.0
+    assert s.aux["depth"].shape == (1, n, fh, fw)
+    assert s.aux["depth"].dtype == torch.int64
+    assert 0 < float(s.aux["bev_seg"].mean()) < 1
+    assert float(s.aux["pv_seg"].max()) == 1.0
     assert int((s.aux["depth"] >= 0).sum()) > 0
     # cached frames hold them, and reloading gives the same GT
     files = list(cache.rglob("*.npz"))
@@ -65,13 +68,15 @@ def test_samples_carry_the_aux_gt(run):
 def test_aux_loss_falls(run, name):
     cfg, _, _, curves = run
     c = curves[name]
-    assert len(c) == STEPS and np.all(np.isfinite(c)) and c[0] > 0
+    assert len(c) == STEPS
+    assert np.all(np.isfinite(c))
+    assert c[0] > 0
     first, last = c[:WINDOW].mean(), c[-WINDOW:].mean()
     assert last < 0.95 * first, f"{cfg.name} {name}: first {c[:WINDOW]} last {c[-WINDOW:]}"
 
 
 def test_cached_frames_without_aux_gt_are_not_reused(tmp_path):
-    plain, aux = get_config("tiny_fusion"), get_config("tiny_admapv2")
+    plain, aux = resolve_config("tiny_fusion"), resolve_config("tiny_admapv2")
     load_samples(plain, 0, [0], cache_dir=tmp_path, progress=False)
     samples = load_samples(aux, 0, [0], cache_dir=tmp_path, progress=False)
     assert set(samples[0].aux) == {"bev_seg", "pv_seg", "depth"}

@@ -28,7 +28,8 @@ def test_focal_confident_right_answer_is_nearly_free():
 def test_focal_gradient_direction():
     logits = torch.zeros((1, 3), requires_grad=True)
     sigmoid_focal_loss(logits, torch.tensor([2])).backward()
-    assert logits.grad[0, 2] < 0 and (logits.grad[0, :2] > 0).all()
+    assert logits.grad[0, 2] < 0
+    assert (logits.grad[0, :2] > 0).all()
 
 
 def test_points_l1():

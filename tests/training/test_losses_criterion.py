@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 import torch
 
-from admap.config.presets import get_config
+from admap.config.resolve import resolve_config
 from admap.data import MapElement
 from admap.training.losses import COMPONENTS, MapCriterion, official_stack_weights
 from admap.training.targets import build_targets
 
-CFG = get_config("tiny_camera")
+CFG = resolve_config("tiny_camera")
 
 
 def fake_outputs(seed=0, s=3, layers=2, q=6):
@@ -63,7 +63,8 @@ def test_official_vddl_reports_a_value_but_no_gradient():
     official, g_official = grads("official")
     paper, g_paper = grads("paper")
     assert off["loss_vddl"].item() == 0.0
-    assert official["loss_vddl"].item() > 0 and paper["loss_vddl"].item() > 0
+    assert official["loss_vddl"].item() > 0
+    assert paper["loss_vddl"].item() > 0
     assert torch.equal(g_off, g_official)
     assert not torch.allclose(g_off, g_paper)
 
@@ -84,18 +85,19 @@ def test_frame_without_gt_trains_classification_only():
     empty = [build_targets([], CFG.class_names, CFG.pc_range, 20)]
     res = MapCriterion.from_config(CFG)(out, empty)
     res["loss"].backward()
-    assert res["loss_pts"].item() == 0.0 and res["loss_cls"].item() > 0
+    assert res["loss_pts"].item() == 0.0
+    assert res["loss_cls"].item() > 0
     assert out["all_pts_preds"].grad is None or float(out["all_pts_preds"].grad.abs().sum()) == 0.0
 
 
 def test_mismatched_batch_is_an_error():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="1 frames predicted, 2 targets given"):
         MapCriterion.from_config(CFG)(fake_outputs(), targets() * 2)
 
 
 # ----------------------------------------------------------------------------- auxiliary losses
 
-AUX_CFG = get_config("tiny_admapv2")
+AUX_CFG = resolve_config("tiny_admapv2")
 
 
 def aux_outputs(seed=0, s=3, b=1, n=2, q=6, k=3):
@@ -118,7 +120,8 @@ def test_aux_losses_follow_the_config():
 
     out, aux = aux_outputs()
     crit = MapCriterion.from_config(AUX_CFG)
-    assert crit.aux_targets_needed == ("bev_seg", "pv_seg", "depth") and crit.k_one2many == 3
+    assert crit.aux_targets_needed == ("bev_seg", "pv_seg", "depth")
+    assert crit.k_one2many == 3
     res = crit(out, targets(), aux)
     # BEV seg: once per stack, no stack weights
     seg = sum(seg_loss(out["seg"][s], aux["bev_seg"], AUX_CFG.seg_pos_weight, AUX_CFG.loss_seg_weight)
@@ -140,7 +143,8 @@ def test_aux_losses_follow_the_config():
     assert res["loss"].item() == pytest.approx(sum(p.item() for p in parts), rel=1e-6)
     res["loss"].backward()
     for t in (out["seg"], out["pv_seg"], out["depth"], out["one2many_outs"]["all_pts_preds"]):
-        assert t.grad is not None and t.grad.abs().sum() > 0
+        assert t.grad is not None
+        assert t.grad.abs().sum() > 0
 
 
 def test_one2many_lambda_and_missing_aux_targets():

@@ -140,7 +140,7 @@ def test_off_and_bad_mode():
     gt = t([[0, 0], [1, 0]])
     pred = t([[0, 0], [0, 1]]).requires_grad_()
     assert float(vddl_loss(pred, gt, "off").detach()) == 0.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"vddl mode must be one of \('paper', 'official', 'off'\), got 'bogus'"):
         vddl_loss(pred, gt, "bogus")
 
 

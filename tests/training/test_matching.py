@@ -28,7 +28,8 @@ def test_normalisation_round_trip():
 def test_open_polyline_targets():
     # an L of length 10 + 9 = 19 m resampled to 20 points: 1 m apart along the line
     t = build_targets([element("boundary", [[0, 0], [10, 0], [10, 9]])], CLASSES, PC, 20)
-    assert t.labels.tolist() == [2] and t.closed.tolist() == [False]
+    assert t.labels.tolist() == [2]
+    assert t.closed.tolist() == [False]
     assert t.perm_valid.tolist() == [[True, True]]
     metres = denormalize_points(t.points[0].double(), PC).numpy()
     steps = np.hypot(*np.diff(metres, axis=0).T)
@@ -39,7 +40,8 @@ def test_open_polyline_targets():
 
 def test_polygon_orderings_cover_every_start_both_ways():
     square = [[0, 0], [4, 0], [4, 4], [0, 4], [0, 0]]
-    assert is_closed(square) and not is_closed(square[:-1])
+    assert is_closed(square)
+    assert not is_closed(square[:-1])
     t = build_targets([element("ped_crossing", square), element("divider", [[0, 0], [0, 5]])],
                       CLASSES, PC, 20)
     assert t.perms.shape == (2, 38, 20, 2)
@@ -94,10 +96,12 @@ def test_points_cost_takes_the_best_ordering():
     t = build_targets([element("divider", [[-5, 0], [5, 0]])], CLASSES, PC, 20)
     pred = t.perms[0, 1][None]
     cost, order = ordered_points_cost(pred, t.perms, t.perm_valid)
-    assert float(cost) == pytest.approx(0.0, abs=1e-6) and int(order) == 1
+    assert float(cost) == pytest.approx(0.0, abs=1e-6)
+    assert int(order) == 1
     # L1 summed over points and coordinates: shifting every x by 0.01 costs 20 * 0.01
     cost, order = ordered_points_cost(t.perms[0, 0][None] + torch.tensor([0.01, 0.0]), t.perms, t.perm_valid)
-    assert float(cost) == pytest.approx(0.2, abs=1e-5) and int(order) == 0
+    assert float(cost) == pytest.approx(0.2, abs=1e-5)
+    assert int(order) == 0
 
 
 def test_hand_made_assignment():

@@ -11,11 +11,14 @@ make OpenMP barriers stall.
 import pytest
 import torch
 
-from admap.config.presets import get_config, padded_size
+from admap.config.presets import padded_size
+from admap.config.resolve import resolve_config
 from admap.modeling.model import build_model
-from admap.training.train import TrainConfig, evaluate_model, load_samples, summary, train
+from admap.training.evaluation import evaluate_model, summary
+from admap.training.loop import TrainConfig, train
+from admap.training.samples import load_samples
 
-CFG = get_config("tiny_fusion").replace(
+CFG = resolve_config("tiny_fusion").replace(
     name="overfit", image_scale=0.1, image_size=padded_size((900, 1600), 0.1), num_vec=8, max_num=16,
     num_heads=4, dropout=0.0, num_decoder_layers=1, camera_names=("CAM_FRONT", "CAM_BACK"))
 FRAMES = [(8, 11, "straight"), (8, 8, "straight")]
@@ -48,4 +51,5 @@ def test_overfit_two_frames(one_thread):
     best = max(history, key=lambda rec: rec["AP_thr"]["1.5"])
     trace = [(rec["step"], round(rec["AP_thr"]["1.5"], 3)) for rec in history]
     assert best["AP_thr"]["1.5"] >= TARGET_AP, f"AP@1.5 by step: {trace}"
-    assert best["ACD"] is not None and best["ACD"] < 1.0
+    assert best["ACD"] is not None
+    assert best["ACD"] < 1.0

@@ -1,4 +1,5 @@
 """Training plumbing: schedule, optimiser groups, exact point reduction, a real step, the CLI."""
+import itertools
 import json
 import math
 
@@ -6,13 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from admap.config.presets import get_config, padded_size
+from admap.config.presets import padded_size
+from admap.config.resolve import resolve_config
 from admap.data import MapElement
 from admap.modeling.checkpoint import load_model
 from admap.modeling.lidar.voxelize import hard_voxelize
 from admap.modeling.model import build_model
-from admap.training.train import (TrainConfig, augment_inputs, load_samples, lr_factor, main, param_groups,
-                                  predict_elements, train, voxel_kept_points)
+from admap.training.cli import main
+from admap.training.evaluation import predict_elements
+from admap.training.loop import TrainConfig, lr_factor, param_groups, train
+from admap.training.samples import augment_inputs, load_samples, voxel_kept_points
 
 
 @pytest.fixture(autouse=True)
@@ -23,7 +27,7 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-SMALL = get_config("tiny_fusion").replace(
+SMALL = resolve_config("tiny_fusion").replace(
     name="test_small", image_scale=0.1, image_size=padded_size((900, 1600), 0.1), num_vec=12, max_num=20,
     num_heads=4, num_decoder_layers=1, dropout=0.0)
 
@@ -35,7 +39,7 @@ def test_lr_schedule():
     assert lr_factor(100, total, warm) == pytest.approx(0.5 * (1 + math.cos(math.pi * 0.1)) * (1 - 1e-3) + 1e-3)
     assert lr_factor(total, total, warm) == pytest.approx(1e-3)
     values = [lr_factor(s, total, warm) for s in range(warm, total + 1)]
-    assert all(a >= b for a, b in zip(values, values[1:]))
+    assert all(a >= b for a, b in itertools.pairwise(values))
     assert TrainConfig(steps=300).warmup_steps() == 30
     assert TrainConfig(steps=100000).warmup_steps() == 500
 
@@ -81,7 +85,7 @@ def frame_sample(tmp_path_factory):
 def test_cached_sample_round_trip(frame_sample, tmp_path):
     s = frame_sample[0]
     assert s.targets.num_gt == len(s.gt) > 0
-    assert s.inputs["img"].shape == (1, 6, 3) + SMALL.image_size
+    assert s.inputs["img"].shape == (1, 6, 3, *SMALL.image_size)
     again = load_samples(SMALL, 3, [0], tmp_path, progress=False)[0]
     fresh = load_samples(SMALL, 3, [0], None, progress=False)[0]
     for k in s.inputs:
@@ -106,13 +110,15 @@ def test_training_steps_lower_the_loss_and_save(frame_sample, tmp_path):
     hist = train(model, frame_sample, TrainConfig(steps=12, lr=1e-3, warmup=2), frame_sample, out=out,
                  progress=False)
     assert loss() < before
-    assert hist[-1]["step"] == 12 and "mAP" in hist[-1]
+    assert hist[-1]["step"] == 12
+    assert "mAP" in hist[-1]
     loaded, _ = load_model(out)
     assert loaded.cfg == SMALL
     for k, v in model.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v)
     elements = predict_elements(loaded, s.inputs)
-    assert len(elements) == SMALL.max_num and all(isinstance(e, MapElement) for e in elements)
+    assert len(elements) == SMALL.max_num
+    assert all(isinstance(e, MapElement) for e in elements)
 
 
 def test_cli_trains_and_evaluates(tmp_path, capsys):
@@ -122,10 +128,12 @@ def test_cli_trains_and_evaluates(tmp_path, capsys):
     rc = main(["--config", str(cfg_path), "--steps", "2", "--out", str(out), "--train-frames", "1",
                "--eval-frames", "1", "--data-seed", "3", "--eval-seed", "3", "--cache-dir", str(tmp_path / "c"),
                "--vddl-mode", "official", "--no-progress", "--log", str(tmp_path / "log.jsonl")])
-    assert rc == 0 and out.exists()
+    assert rc == 0
+    assert out.exists()
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["step"] == 2
     ckpt = torch.load(out, weights_only=True)
-    assert ckpt["train"]["vddl_mode"] == "official" and ckpt["train"]["step"] == 2
+    assert ckpt["train"]["vddl_mode"] == "official"
+    assert ckpt["train"]["step"] == 2
     rc = main(["--eval", str(out), "--eval-frames", "1", "--eval-seed", "3", "--cache-dir", str(tmp_path / "c"),
                "--no-progress"])
     assert rc == 0

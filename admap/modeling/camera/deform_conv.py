@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["deform_conv2d", "DeformConv2d", "DeformConv2dPack"]
+__all__ = ["DeformConv2d", "DeformConv2dPack", "deform_conv2d"]
 
 
 def _pair(v: int | tuple[int, int]) -> tuple[int, int]:

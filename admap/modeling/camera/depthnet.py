@@ -14,7 +14,7 @@ from torch.utils.checkpoint import checkpoint
 from admap.modeling.camera.deform_conv import DeformConv2dPack
 from admap.modeling.camera.resnet import BasicBlock
 
-__all__ = ["Mlp", "SELayer", "ASPPModule", "ASPP", "DepthNet"]
+__all__ = ["ASPP", "ASPPModule", "DepthNet", "Mlp", "SELayer"]
 
 CAMERA_VECTOR_DIM = 22
 

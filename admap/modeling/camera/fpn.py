@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ConvModule", "FPN"]
+__all__ = ["FPN", "ConvModule"]
 
 
 class ConvModule(nn.Module):

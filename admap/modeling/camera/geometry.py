@@ -9,8 +9,14 @@ from __future__ import annotations
 import torch
 
 __all__ = [
-    "inverse_3x3", "adjugate_inverse_3x3", "rigid_inverse", "split_rt", "camera_vector", "create_frustum",
-    "frustum_to_lidar", "apply_3x3",
+    "adjugate_inverse_3x3",
+    "apply_3x3",
+    "camera_vector",
+    "create_frustum",
+    "frustum_to_lidar",
+    "inverse_3x3",
+    "rigid_inverse",
+    "split_rt",
 ]
 
 
@@ -128,8 +134,13 @@ def create_frustum(image_hw: tuple[int, int], feat_hw: tuple[int, int],
 
 
 def apply_3x3(m: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """m (..., 3, 3) times column vectors p (..., 3), broadcasting the leading dims."""
-    return (m @ p.unsqueeze(-1)).squeeze(-1)
+    """m (..., 3, 3) times column vectors p (..., 3), broadcasting the leading dims.
+
+    Written as three broadcast multiply-adds, summed in column order: a MatMul over
+    broadcast (3, 3) x (3, 1) batches is one tiny GEMM per point in ONNX Runtime; this
+    form runs at elementwise rate (and gives the bits of torch's CPU matmul on the test rigs).
+    """
+    return m[..., 0] * p[..., 0:1] + m[..., 1] * p[..., 1:2] + m[..., 2] * p[..., 2:3]
 
 
 def frustum_to_lidar(frustum: torch.Tensor, camera2ego: torch.Tensor, intrinsics: torch.Tensor,

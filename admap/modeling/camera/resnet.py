@@ -8,6 +8,7 @@ they only change training behaviour (frozen parameters, BN kept in eval mode).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -90,7 +91,7 @@ class ResNet(nn.Module):
     Output strides are 4, 8, 16, 32 for stages 0..3 (with default ``strides``).
     """
 
-    arch_settings = {
+    arch_settings: ClassVar[dict[int, tuple[type[nn.Module], tuple[int, int, int, int]]]] = {
         18: (BasicBlock, (2, 2, 2, 2)),
         34: (BasicBlock, (3, 4, 6, 3)),
         50: (Bottleneck, (3, 4, 6, 3)),

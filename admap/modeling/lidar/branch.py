@@ -8,6 +8,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from admap.config.presets import ADMapConfig
 from admap.modeling.lidar.sparse_encoder import SparseEncoder
 from admap.modeling.lidar.voxelize import Voxelization
 
@@ -28,11 +29,22 @@ class LidarBranch(nn.Module):
         self.voxelize = Voxelization(**voxelize, exportable=exportable)
         self.backbone = SparseEncoder(**backbone, exportable=exportable)
 
+    @classmethod
+    def from_config(cls, cfg: ADMapConfig, exportable: bool = False) -> LidarBranch:
+        """The lidar branch of a fusion config, with the official module settings."""
+        return cls(voxelize=dict(max_num_points=cfg.max_points_per_voxel, point_cloud_range=list(cfg.lidar_range),
+                                 voxel_size=list(cfg.lidar_voxel_size), max_voxels=list(cfg.max_voxels)),
+                   backbone=dict(in_channels=cfg.lidar_in_channels, sparse_shape=list(cfg.sparse_shape),
+                                 base_channels=cfg.sparse_base_channels, output_channels=cfg.sparse_output_channels,
+                                 order=("conv", "norm", "act"), encoder_channels=cfg.sparse_encoder_channels,
+                                 encoder_paddings=cfg.sparse_encoder_paddings, block_type="basicblock"),
+                   exportable=exportable)
+
     def voxel_features(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Voxel means (M, C), coords (M, 4) [0, x, y, z] and point counts (M,), in (x, y, z)
         grid order: the kept voxels are the official ones, listed in the order the encoder
         works in (its output does not depend on the order)."""
-        means, coors, num_points = self.voxelize.means(points, order="grid")
+        means, coors, num_points = self.voxelize(points, mean=True, order="grid")
         coords = torch.cat([torch.zeros_like(coors[:, :1]), coors], dim=1)
         return means, coords, num_points
 

@@ -104,7 +104,7 @@ class SparseTensor:
             m = self.coords.shape[0]
             grid = torch.full((volume,), m, dtype=dtype, device=self.coords.device)
             rows = torch.ones_like(self.coords[:, 0], dtype=dtype).cumsum(0, dtype=dtype) - 1
-            shifted = self.coords + torch.tensor((0,) + tuple(border), device=self.coords.device)
+            shifted = self.coords + torch.tensor((0, *border), device=self.coords.device)
             self.cache[key] = grid.scatter_(0, linear_index(shifted, shape), rows)
         return self.cache[key]
 
@@ -132,8 +132,8 @@ def tap_rules(out_coords: Tensor, source: SparseTensor, kernel: Int3, stride: In
     """
     border = _border(kernel, padding, dilation)
     shape = source.padded_shape(border)
-    base = out_coords * torch.tensor((1,) + tuple(stride), device=out_coords.device) \
-        + torch.tensor((0,) + tuple(b - p for b, p in zip(border, padding)), device=out_coords.device)
+    base = out_coords * torch.tensor((1, *stride), device=out_coords.device) \
+        + torch.tensor((0, *(b - p for b, p in zip(border, padding))), device=out_coords.device)
     step = (shape[1] * shape[2], shape[2], 1)
     taps = torch.zeros((), dtype=torch.long)
     for axis in (2, 0, 1):
@@ -254,7 +254,7 @@ def _pooled_output_coords(occ: Tensor, border: Int3, out_shape: Int3, kernel: In
     slices (measurements in the README)."""
     window = tuple(b - p for b, p in zip(border, padding))
     extent = tuple((o - 1) * s + (k - 1) * d + 1 for o, s, k, d in zip(out_shape, stride, kernel, dilation))
-    occ = occ[(slice(None),) + tuple(slice(w, w + e) for w, e in zip(window, extent))]
+    occ = occ[(slice(None), *(slice(w, w + e) for w, e in zip(window, extent)))]
     hit = F.max_pool3d(occ.to(torch.float32)[:, None], kernel, stride, dilation=dilation)
     return torch.nonzero(hit[:, 0] > 0)
 
@@ -285,7 +285,7 @@ def span_groups(rules: Tensor, num_inputs: int, planes: int) -> tuple[list, Tens
     a group (possibly empty, no merging), as ``(rows, tap0, tap1, rules)`` with the rows
     from ``NonZero``; returns the groups and the inverse of their concatenated row order.
     One plane gives a single full group and no inverse."""
-    m, k = rules.shape
+    _m, k = rules.shape
     if planes == 1:
         return [(None, 0, k, rules)], None
     per_plane = k // planes
@@ -308,7 +308,7 @@ def grouped_matmul(features: Tensor, groups: list, inverse: Tensor | None, weigh
     """``relu(gather_matmul(...) + bias + residual)`` over ``span_groups``: one gather + GEMM
     per plane span, with bias (and ReLU when there is no residual) applied per group, where
     ONNX Runtime fuses them into the GEMM."""
-    k, cin, cout = weight.shape
+    _k, cin, cout = weight.shape
     table = torch.cat([features, features.new_zeros(1, cin)])
     outs = []
     for _, lo, hi, rules in groups:
@@ -390,7 +390,7 @@ class SparseConvNd(SparseModule):
         dtype = torch.int32 if planned else torch.long
         if self.subm:
             out_coords, out_shape, cache = x.coords, x.spatial_shape, x.cache
-            key = ("subm", dtype) + geom
+            key = ("subm", dtype, *geom)
             if key not in cache:
                 cache[key] = tap_rules(x.coords, x, *geom, dtype=dtype)
             rules = cache[key]
@@ -398,11 +398,11 @@ class SparseConvNd(SparseModule):
             out_coords, out_shape = strided_output_coords(x, *geom, exportable=self.exportable)
             rules, cache = tap_rules(out_coords, x, *geom, dtype=dtype), None
         if planned:
-            plan = self._plan(x, ("plan",) + geom, TapPlan, rules)
+            plan = self._plan(x, ("plan", *geom), TapPlan, rules)
             feats = kernels.planned_matmul(x.features, plan, w, bias, residual, relu,
                                            kernels.packed_weights(self, self.weight, scale))
         elif self.exportable:
-            plan = self._plan(x, ("span_groups",) + geom, span_groups, rules)
+            plan = self._plan(x, ("span_groups", *geom), span_groups, rules)
             feats = grouped_matmul(x.features, *plan, w, bias, residual, relu)
         else:
             feats = gather_matmul(x.features, rules, w)

@@ -24,8 +24,14 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from admap.modeling.lidar.sparse_conv import (SparseConv3d, SparseConvNd, SparseModule, SparseTensor, SubMConv3d,
-                                              linear_index)
+from admap.modeling.lidar.sparse_conv import (
+    SparseConv3d,
+    SparseConvNd,
+    SparseModule,
+    SparseTensor,
+    SubMConv3d,
+    linear_index,
+)
 
 _CONVS = {"SubMConv3d": SubMConv3d, "SparseConv3d": SparseConv3d}
 

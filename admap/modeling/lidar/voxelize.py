@@ -92,7 +92,7 @@ def hard_voxelize(points: Tensor, voxel_size: Sequence[float],
     if eager:
         return _hard_voxelize_eager(points, voxel_size, point_cloud_range, max_num_points,
                                     max_voxels, order)
-    gx, gy, gz = dims = grid_size(point_cloud_range, voxel_size)
+    _gx, gy, gz = dims = grid_size(point_cloud_range, voxel_size)
     key, keep = _export_keys(points, dims, voxel_size, point_cloud_range)
 
     idx = torch.nonzero(keep)[:, 0]
@@ -330,7 +330,14 @@ class Voxelization(nn.Module):
         self.max_voxels = (int(mv[0]), int(mv[1]))
         self.grid_size = grid_size(self.point_cloud_range, self.voxel_size)
 
-    def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, points: Tensor, mean: bool = False, order: str = "appearance") -> tuple[Tensor, Tensor, Tensor]:
+        """Voxels (M, P, C) as the official op gives them, or with ``mean`` their means (M, C)
+        (:meth:`means`); coords (M, 3) and counts (M,). Called as a module (not through
+        :meth:`means`) by the lidar branch, so hooks and export name scopes see the voxelizer."""
+        if mean:
+            return self.means(points, order)
+        if order != "appearance":
+            raise ValueError(f"order: the official voxels come in appearance order only, got {order!r}")
         return hard_voxelize(points, self.voxel_size, self.point_cloud_range,
                              self.max_num_points, self.cap, exportable=self.exportable)
 

@@ -16,7 +16,9 @@ from torch import Tensor, nn
 
 from admap.config.translate import ADMAP_LAYER, DECOUPLED_LAYER
 from admap.modeling.transformer.attention import MultiheadAttention
+from admap.modeling.transformer.decoupled_layer import DecoupledDetrTransformerDecoderLayer
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, SpatialShapes
+from admap.modeling.transformer.ffn import FFN, default_rate
 from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
 
 
@@ -24,25 +26,6 @@ def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
     """mmdet's clamped logit."""
     x = x.clamp(min=0, max=1)
     return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
-
-
-class FFN(nn.Module):
-    """mmcv FFN with two fcs: x + drop(fc2(drop(relu(fc1(x)))))."""
-
-    def __init__(self, embed_dims: int, feedforward_channels: int, ffn_drop: float = 0.0):
-        super().__init__()
-        self.layers = nn.Sequential(
-            nn.Sequential(nn.Linear(embed_dims, feedforward_channels), nn.ReLU(inplace=True),
-                          nn.Dropout(ffn_drop)),
-            nn.Linear(feedforward_channels, embed_dims),
-            nn.Dropout(ffn_drop))
-
-    def forward(self, x: Tensor, identity: Tensor | None = None) -> Tensor:
-        return (x if identity is None else identity) + self.layers(x)
-
-
-def _default(value: float | None, fallback: float) -> float:
-    return fallback if value is None else value
 
 
 class DecoderLayer(nn.Module):
@@ -62,12 +45,12 @@ class DecoderLayer(nn.Module):
         self.attentions = nn.ModuleList([
             MultiheadAttention(embed_dims, num_heads, dropout=dropout),
             CustomMSDeformableAttention(embed_dims, msda_heads or num_heads, num_levels,
-                                        num_points, dropout=_default(msda_dropout, dropout)),
+                                        num_points, dropout=default_rate(msda_dropout, dropout)),
             CustomInstanceSelfAttention(embed_dims, num_heads, num_instance=num_vec,
-                                        num_pts=num_pts, dropout=_default(iia_dropout, dropout)),
+                                        num_pts=num_pts, dropout=default_rate(iia_dropout, dropout)),
         ])
         self.ffns = nn.ModuleList([
-            FFN(embed_dims, feedforward_channels, _default(ffn_drop, dropout))])
+            FFN(embed_dims, feedforward_channels, default_rate(ffn_drop, dropout))])
         self.norms = nn.ModuleList([nn.LayerNorm(embed_dims) for _ in range(4)])
 
     def forward(self, query: Tensor, query_pos: Tensor, value: Tensor, reference_points: Tensor,
@@ -83,9 +66,6 @@ class DecoderLayer(nn.Module):
 
 def decoder_layer_class(layer_type: str) -> type[nn.Module]:
     """Official layer type name -> our layer class; ValueError if unknown."""
-    # Imported here: decoupled_layer uses this module's FFN.
-    from admap.modeling.transformer.decoupled_layer import DecoupledDetrTransformerDecoderLayer
-
     classes = {ADMAP_LAYER: DecoderLayer, DECOUPLED_LAYER: DecoupledDetrTransformerDecoderLayer}
     if layer_type not in classes:
         raise ValueError(f"unsupported decoder layer type {layer_type!r} (known: {sorted(classes)})")

@@ -26,8 +26,8 @@ import torch
 from torch import Tensor, nn
 
 from admap.modeling.transformer.attention import MultiheadAttention
-from admap.modeling.transformer.decoder import FFN, _default
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention, SpatialShapes
+from admap.modeling.transformer.ffn import FFN, default_rate
 
 
 def one2many_attn_mask(num_vec_one2one: int, num_vec_one2many: int,
@@ -62,10 +62,10 @@ class DecoupledDetrTransformerDecoderLayer(nn.Module):
             MultiheadAttention(embed_dims, num_heads, dropout=dropout),
             MultiheadAttention(embed_dims, num_heads, dropout=dropout),
             CustomMSDeformableAttention(embed_dims, msda_heads or num_heads, num_levels,
-                                        num_points, dropout=_default(msda_dropout, dropout)),
+                                        num_points, dropout=default_rate(msda_dropout, dropout)),
         ])
         self.ffns = nn.ModuleList([
-            FFN(embed_dims, feedforward_channels, _default(ffn_drop, dropout))])
+            FFN(embed_dims, feedforward_channels, default_rate(ffn_drop, dropout))])
         self.norms = nn.ModuleList([nn.LayerNorm(embed_dims) for _ in range(4)])
         # A constant of the configuration, not a checkpoint entry.
         self.register_buffer("one2many_mask", one2many_attn_mask(num_vec_one2one, num_vec_one2many),

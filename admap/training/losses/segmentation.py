@@ -13,8 +13,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["BEV_SEG_POS_WEIGHT", "BEV_SEG_WEIGHT", "PV_SEG_POS_WEIGHT", "PV_SEG_WEIGHT",
-           "seg_loss", "bev_seg_loss", "pv_seg_loss"]
+__all__ = [
+    "BEV_SEG_POS_WEIGHT",
+    "BEV_SEG_WEIGHT",
+    "PV_SEG_POS_WEIGHT",
+    "PV_SEG_WEIGHT",
+    "bev_seg_loss",
+    "pv_seg_loss",
+    "seg_loss",
+]
 
 BEV_SEG_POS_WEIGHT = 4.0
 BEV_SEG_WEIGHT = 1.0

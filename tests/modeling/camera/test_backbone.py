@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from admap.modeling.camera.fpn import FPN
 from admap.golden import NOISE_BOUNDS, load_strict
+from admap.modeling.camera.fpn import FPN
 from admap.modeling.camera.lss import LSSTransform
 from admap.modeling.camera.resnet import ResNet
-
 
 
 def _tsv(golden_root, prefix: str) -> dict[str, tuple[int, ...]]:
@@ -46,7 +45,7 @@ def test_resnet50_fpn_official_shapes():
     assert p5.shape == (1, 256, 2, 3)
 
 
-@pytest.mark.parametrize("prefix,build", [
+@pytest.mark.parametrize(("prefix", "build"), [
     ("img_backbone.", lambda: ResNet(50, out_indices=(3,), frozen_stages=1, norm_eval=True)),
     ("img_neck.", lambda: FPN([2048], 256, 1, add_extra_convs="on_output", relu_before_extra_convs=True)),
     ("pts_bbox_head.transformer.encoder.", lambda: LSSTransform(
@@ -59,7 +58,8 @@ def test_state_dict_matches_paper_checkpoint(prefix, build, golden_root):
 def test_lss_frozen_grid_constants():
     m = LSSTransform(256, 256, 32, [-15.0, -30.0, -10.0, 15.0, 30.0, 10.0], [0.15, 0.15, 20],
                      [1.0, 35.0, 0.5], 2)
-    assert m.grid == (200, 400, 1) and m.D == 68
+    assert m.grid == (200, 400, 1)
+    assert m.D == 68
     assert torch.allclose(m.bx, torch.tensor([-14.925, -29.925, 0.0]))
     assert not any(p.requires_grad for p in (m.dx, m.bx, m.nx))
 
@@ -73,7 +73,8 @@ def test_norm_eval_keeps_running_stats_and_frozen_stages():
     assert not any(p.requires_grad for p in net.conv1.parameters())
     assert not any(p.requires_grad for p in net.layer1.parameters())
     assert all(p.requires_grad for p in net.layer2.parameters())
-    assert not net.layer1.training and not net.bn1.training
+    assert not net.layer1.training
+    assert not net.bn1.training
 
 
 def test_train_mode_uses_batch_stats_without_norm_eval():
@@ -128,7 +129,7 @@ def test_camera_branch_matches_e2e_intermediates(golden_root):
         return {k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)}
 
     inputs, outputs = np.load(e2e / "inputs.npz"), np.load(e2e / "outputs.npz")
-    t = lambda k: torch.from_numpy(np.array(inputs[k]))  # noqa: E731
+    t = lambda k: torch.from_numpy(np.array(inputs[k]))
     backbone = ResNet(18, out_indices=(3,), frozen_stages=1, norm_eval=True).eval()
     neck = FPN([512], 256, 1, add_extra_convs="on_output", relu_before_extra_convs=True).eval()
     lss = LSSTransform(256, 256, 32, [-15.0, -30.0, -10.0, 15.0, 30.0, 10.0], [0.15, 0.15, 20],
@@ -143,7 +144,7 @@ def test_camera_branch_matches_e2e_intermediates(golden_root):
         feats = neck(backbone(img.flatten(0, 1)))[0]
         feats = feats.view(b, n, *feats.shape[1:])
         out = lss(feats, t("camera2ego"), t("cam_intrinsics"), t("img_aug_matrix"), t("lidar2ego"), hw)
-    err = lambda a, ref: float((a - torch.from_numpy(np.array(outputs[ref]))).abs().max())  # noqa: E731
+    err = lambda a, ref: float((a - torch.from_numpy(np.array(outputs[ref]))).abs().max())
     # the fixture's tolerance (its depth alone is 2e-4 from a float64 evaluation), and the
     # measured float32 noise bound of the camera BEV (admap.golden.NOISE_BOUNDS)
     tol = json.loads((e2e / "meta.json").read_text())["tolerance"]

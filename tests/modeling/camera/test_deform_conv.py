@@ -48,7 +48,7 @@ def _deform_conv_ref(x, offset, weight, stride, pad, dil, groups, dg):
     return out
 
 
-@pytest.mark.parametrize("stride,pad,dil,groups,dg", [(1, 1, 1, 4, 1), (2, 1, 1, 2, 2), (1, 2, 2, 1, 2)])
+@pytest.mark.parametrize(("stride", "pad", "dil", "groups", "dg"), [(1, 1, 1, 4, 1), (2, 1, 1, 2, 2), (1, 2, 2, 1, 2)])
 def test_dcn_matches_per_pixel_reference(stride, pad, dil, groups, dg):
     g = torch.Generator().manual_seed(stride * 10 + dg)
     x = torch.randn(2, 8, 6, 7, generator=g, dtype=torch.float64)
@@ -75,7 +75,7 @@ def test_dcn_float32_error_small():
     assert (got.double() - ref).abs().max() < 1e-5
 
 
-@pytest.mark.parametrize("stride,pad,dil,groups", [(1, 1, 1, 4), (2, 0, 1, 1), (1, 2, 2, 2)])
+@pytest.mark.parametrize(("stride", "pad", "dil", "groups"), [(1, 1, 1, 4), (2, 0, 1, 1), (1, 2, 2, 2)])
 def test_zero_offsets_equal_conv2d(stride, pad, dil, groups):
     torch.manual_seed(0)
     x = torch.randn(2, 8, 9, 11)

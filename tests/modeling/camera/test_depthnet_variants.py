@@ -23,7 +23,8 @@ def test_admap_depthnet_layout():
     net = DepthNet(16, 16, 16, 10)
     assert isinstance(net.depth_conv[4], DeformConv2dPack)
     sd = {k: tuple(v.shape) for k, v in net.state_dict().items()}
-    assert sd["depth_conv.3.conv1.weight"] == (16, 80, 1, 1) and sd["depth_conv.5.weight"] == (10, 16, 1, 1)
+    assert sd["depth_conv.3.conv1.weight"] == (16, 80, 1, 1)
+    assert sd["depth_conv.5.weight"] == (10, 16, 1, 1)
 
 
 def test_lss_passes_the_variant_and_returns_the_depth_softmax():

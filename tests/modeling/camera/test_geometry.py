@@ -3,8 +3,15 @@ import math
 
 import torch
 
-from admap.modeling.camera.geometry import (adjugate_inverse_3x3, camera_vector, create_frustum, frustum_to_lidar,
-                            inverse_3x3, rigid_inverse)
+from admap.modeling.camera.geometry import (
+    adjugate_inverse_3x3,
+    apply_3x3,
+    camera_vector,
+    create_frustum,
+    frustum_to_lidar,
+    inverse_3x3,
+    rigid_inverse,
+)
 
 
 def _rotations(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -46,9 +53,13 @@ def test_inverse_3x3_exact_on_intrinsics_and_scaling():
     k = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     inv = inverse_3x3(k)
     f = torch.tensor
-    assert inv[0, 0] == 1.0 / f(fx) and inv[1, 1] == 1.0 / f(fy)
-    assert inv[0, 2] == -f(cx) / f(fx) and inv[1, 2] == -f(cy) / f(fy)
-    assert inv[2, 2] == 1.0 and inv[0, 1] == 0 and inv[2, 0] == 0
+    assert inv[0, 0] == 1.0 / f(fx)
+    assert inv[1, 1] == 1.0 / f(fy)
+    assert inv[0, 2] == -f(cx) / f(fx)
+    assert inv[1, 2] == -f(cy) / f(fy)
+    assert inv[2, 2] == 1.0
+    assert inv[0, 1] == 0
+    assert inv[2, 0] == 0
     s = torch.tensor([0.48, 0.44, 0.2371])
     d = torch.diag_embed(torch.stack([s, s, torch.ones(3)], -1))
     assert torch.equal(inverse_3x3(d).diagonal(dim1=-2, dim2=-1)[:, 0], 1.0 / s)
@@ -118,3 +129,16 @@ def test_frustum_to_lidar_matches_official_formula():
     assert got.shape == (b, n, 68, 15, 25, 3)
     assert (got - ref).abs().max() < 2e-5
     assert torch.equal(frustum_to_lidar(frustum, c2e, k[..., :3, :3], aug, l2e), got)
+
+
+def test_apply_3x3_gives_the_bits_of_matmul_on_the_deploy_rig():
+    """The frustum's cells flip on one ulp, so the elementwise form must not change a bit."""
+    from admap.config.resolve import resolve_config
+    from admap.deploy.sample_inputs import camera_rig
+
+    cfg = resolve_config("nuscenes_fusion")
+    c2e, k, _aug = camera_rig(cfg)
+    frustum = create_frustum(cfg.image_size, (15, 25), cfg.dbound)
+    m = (c2e[:, :3, :3] @ inverse_3x3(k[:, :3, :3])).view(6, 1, 1, 1, 3, 3)
+    p = frustum.unsqueeze(0) * torch.tensor([1.3, 0.7, 1.0])
+    assert torch.equal(apply_3x3(m, p), (m @ p.unsqueeze(-1)).squeeze(-1))

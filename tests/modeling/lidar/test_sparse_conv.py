@@ -35,7 +35,7 @@ def dense_reference(conv, coords, feats, shape, batch):
     out = F.conv3d(dense, w, stride=conv.stride, padding=conv.padding, dilation=conv.dilation)
     occ = to_dense(coords, torch.ones(len(coords), 1), shape, batch)
     if conv.subm:
-        out = out[(slice(None), slice(None)) + tuple(slice(0, s) for s in shape)]
+        out = out[(slice(None), slice(None), *(slice(0, s) for s in shape))]
         active = occ
     else:
         ones = torch.ones(1, 1, *conv.kernel_size)
@@ -62,12 +62,13 @@ def pair(cls, kw, cin=3, cout=4, **extra):
     eager = cls(cin, cout, **kw, **extra)
     export = cls(cin, cout, **kw, **extra, exportable=True)
     export.load_state_dict(eager.state_dict())
-    assert not eager.exportable and export.exportable
+    assert not eager.exportable
+    assert export.exportable
     return eager, export
 
 
 @pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
-@pytest.mark.parametrize("cls,kw", CASES)
+@pytest.mark.parametrize(("cls", "kw"), CASES)
 def test_conv_matches_dense(cls, kw, exportable):
     """With autograd on: the training path (eager formulation) or the span groups."""
     torch.manual_seed(0)
@@ -197,7 +198,7 @@ def planned_paths(request, monkeypatch):
     return request.param
 
 
-@pytest.mark.parametrize("cls,kw", CASES)
+@pytest.mark.parametrize(("cls", "kw"), CASES)
 def test_planned_inference_matches_dense(cls, kw, planned_paths):
     """The eager no-grad path (plane-span groups, reused gather buffer, out= GEMMs) on the
     same rules as the dense reference, with several groups present."""
@@ -209,8 +210,9 @@ def test_planned_inference_matches_dense(cls, kw, planned_paths):
         ref, _ = dense_reference(conv, coords, feats, SHAPE, 2)
     torch.testing.assert_close(out.dense(), ref, rtol=1e-5, atol=1e-5)
     if conv.subm and conv.kernel_size[2] == 3:
-        plan = x.cache[("plan",) + conv.geometry()]
-        assert len(plan.groups) > 1 and plan.inverse is not None
+        plan = x.cache[("plan", *conv.geometry())]
+        assert len(plan.groups) > 1
+        assert plan.inverse is not None
 
 
 def test_plan_groups_skip_absent_planes():
@@ -240,7 +242,8 @@ def test_planned_epilogue_and_chaining(planned_paths):
     scale, shift = torch.rand(6) + 0.5, torch.randn(6)
     with torch.no_grad():
         y = c1(SparseTensor(feats, coords, SHAPE, 2), scale, shift, relu=True)
-        assert y.features._base is not None and not y.features._base[-1].any()
+        assert y.features._base is not None
+        assert not y.features._base[-1].any()
         z = c2(y, residual=feats, relu=True)
     ref1 = torch.relu(c1(SparseTensor(feats, coords, SHAPE, 2)).features * scale + shift)
     ref2 = torch.relu(c2(SparseTensor(ref1, coords, SHAPE, 2)).features + feats)
@@ -263,7 +266,7 @@ def test_packed_weights_follow_weight_updates(monkeypatch):
     torch.testing.assert_close(second, 2 * first, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("cls,kw", CASES)
+@pytest.mark.parametrize(("cls", "kw"), CASES)
 def test_export_span_groups_match_gather(cls, kw):
     """The export formulation's grouping (every plane span a group, NonZero rows, inverse
     gather) equals the single padded block, with bias, residual and ReLU."""
@@ -277,7 +280,8 @@ def test_export_span_groups_match_gather(cls, kw):
     bias, residual = torch.randn(4), torch.randn(len(out), 4)
     groups, inverse = sc.span_groups(rules, len(feats), conv.kernel_size[2])
     if conv.kernel_size[2] == 3:
-        assert len(groups) == 6 and inverse is not None
+        assert len(groups) == 6
+        assert inverse is not None
         assert sorted(torch.cat([g[0] for g in groups]).tolist()) == list(range(len(out)))
     ref = torch.relu(sc.gather_matmul(feats, rules, w) + bias + residual)
     got = sc.grouped_matmul(feats, groups, inverse, w, bias, residual, relu=True)
@@ -304,7 +308,7 @@ def test_planned_convs_in_concurrent_threads_match_sequential():
                 for _ in range(20):
                     c, f = inputs[i]
                     got[i].append(conv(SparseTensor(f, c, SHAPE, 2)).features.clone())
-        except Exception as exc:  # noqa: BLE001 - reported below
+        except Exception as exc:  # reported below
             errors.append(exc)
 
     threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
@@ -318,7 +322,7 @@ def test_planned_convs_in_concurrent_threads_match_sequential():
             assert torch.equal(out, expected[i])
 
 
-@pytest.mark.parametrize("cls,kw", [c for c in CASES if c[0] is SparseConv3d])
+@pytest.mark.parametrize(("cls", "kw"), [c for c in CASES if c[0] is SparseConv3d])
 def test_export_output_sites_equal_eager(cls, kw):
     """The max-pool formulation of strided output sites (export) lists the same sites, in
     the same order, as the eager OR of strided slices."""
@@ -329,11 +333,12 @@ def test_export_output_sites_equal_eager(cls, kw):
         eager, shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom)
         export, export_shape = sc.strided_output_coords(SparseTensor(feats, coords, SHAPE, 2), *geom,
                                                         exportable=True)
-        assert export_shape == shape and len(eager) > 0
+        assert export_shape == shape
+        assert len(eager) > 0
         assert torch.equal(export, eager)
 
 
-@pytest.mark.parametrize("cls,kw", CASES)
+@pytest.mark.parametrize(("cls", "kw"), CASES)
 def test_export_formulation_equals_eager(cls, kw, planned_paths):
     """Inference (no grad) of one conv built in both formulations, same weights: the planned
     eager path (several plan groups, either GEMM backend) and the export path (max-pool
@@ -345,13 +350,15 @@ def test_export_formulation_equals_eager(cls, kw, planned_paths):
     with torch.no_grad():
         a = eager(SparseTensor(feats, coords, SHAPE, 2))
         b = export(SparseTensor(feats, coords, SHAPE, 2))
-        assert torch.equal(a.coords, b.coords) and a.spatial_shape == b.spatial_shape
+        assert torch.equal(a.coords, b.coords)
+        assert a.spatial_shape == b.spatial_shape
         torch.testing.assert_close(a.features, b.features, rtol=1e-5, atol=1e-5)
         residual = torch.randn(len(a.coords), 4)
         a2 = eager(SparseTensor(feats, coords, SHAPE, 2), scale, shift, residual=residual, relu=True)
         b2 = export(SparseTensor(feats, coords, SHAPE, 2), scale, shift, residual=residual, relu=True)
         torch.testing.assert_close(a2.features, b2.features, rtol=1e-5, atol=1e-5)
-        assert (a2.features > 0).any() and (a2.features == 0).any()
+        assert (a2.features > 0).any()
+        assert (a2.features == 0).any()
         nxt_eager, nxt_export = pair(SubMConv3d, dict(kernel_size=3, padding=1), 4, 5)
         torch.testing.assert_close(nxt_eager(a2).features, nxt_export(b2).features, rtol=1e-5, atol=1e-5)
 

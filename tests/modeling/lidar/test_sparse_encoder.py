@@ -118,7 +118,8 @@ def test_paper_output_shape_and_empty_cloud():
             assert torch.count_nonzero(out) == 0
         pts = torch.tensor([[1.0, 2.0, 0.5, 0.3, 0.0], [float("nan"), 0, 0, 0, 0], [1.0, 2.0, 0.5, float("inf"), 0]])
         out = branch(pts)
-    assert torch.isfinite(out).all() and out.abs().sum() > 0
+    assert torch.isfinite(out).all()
+    assert out.abs().sum() > 0
 
 
 def test_branch_uses_train_and_test_voxel_caps():
@@ -126,7 +127,9 @@ def test_branch_uses_train_and_test_voxel_caps():
     pts = torch.rand(500, 5) * torch.tensor([30.0, 60.0, 8.0, 1, 1]) - torch.tensor([15.0, 30.0, 5.0, 0, 0])
     assert branch.train().voxel_features(pts)[0].shape[0] == 7
     feats, coords, sizes = branch.eval().voxel_features(pts)
-    assert feats.shape == (3, 5) and coords[:, 0].eq(0).all() and sizes.shape == (3,)
+    assert feats.shape == (3, 5)
+    assert coords[:, 0].eq(0).all()
+    assert sizes.shape == (3,)
     assert list(branch.voxelize.state_dict()) == []
 
 
@@ -165,8 +168,10 @@ def test_golden_runner_batches_samples(tmp_path):
     for i, ref in enumerate(singles):
         torch.testing.assert_close(torch.from_numpy(out["lidar_bev"][i:i + 1]), ref)
     n0 = len(branch.voxelize(clouds[0])[1])
-    assert (out["voxel_coords"][:n0, 0] == 0).all() and (out["voxel_coords"][n0:, 0] == 1).all()
-    assert (out["coors_1"] == v1[1].numpy()).all() and (out["num_points_1"] == v1[2].numpy()).all()
+    assert (out["voxel_coords"][:n0, 0] == 0).all()
+    assert (out["voxel_coords"][n0:, 0] == 1).all()
+    assert (out["coors_1"] == v1[1].numpy()).all()
+    assert (out["num_points_1"] == v1[2].numpy()).all()
 
 
 @pytest.mark.parametrize("block_type", ["basicblock", "conv_module"])
@@ -215,7 +220,9 @@ def test_encoder_formulations_agree(block_type):
     export = SparseEncoder(**cfg, exportable=True).eval()
     export.load_state_dict(eager.state_dict())
     convs = [m for m in export.modules() if isinstance(m, (SubMConv3d, SparseConv3d))]
-    assert len(convs) > 5 and all(m.exportable for m in convs) and export.exportable
+    assert len(convs) > 5
+    assert all(m.exportable for m in convs)
+    assert export.exportable
     assert not any(m.exportable for m in eager.modules() if hasattr(m, "exportable"))
     g = torch.Generator().manual_seed(4)
     coords = torch.unique(torch.stack([torch.randint(0, 2, (900,), generator=g)]
@@ -238,7 +245,8 @@ def test_branch_formulations_agree():
     randomize(eager)
     export = LidarBranch(VOXELIZE, backbone, exportable=True).eval()
     export.load_state_dict(eager.state_dict())
-    assert set(_all_flags(export).values()) == {True} and set(_all_flags(eager).values()) == {False}
+    assert set(_all_flags(export).values()) == {True}
+    assert set(_all_flags(eager).values()) == {False}
     assert {"Voxelization", "SparseEncoder", "SubMConv3d", "SparseConv3d"} == set(_all_flags(export))
     g = torch.Generator().manual_seed(5)
     pts = torch.rand(3000, 5, generator=g) * torch.tensor([34.0, 64.0, 9.0, 1, 1]) \
@@ -246,7 +254,8 @@ def test_branch_formulations_agree():
     with torch.no_grad():
         fa, ca, na = eager.voxel_features(pts)
         fb, cb, nb = export.voxel_features(pts)
-        assert torch.equal(ca, cb) and torch.equal(na, nb)
+        assert torch.equal(ca, cb)
+        assert torch.equal(na, nb)
         torch.testing.assert_close(fa, fb, rtol=1e-6, atol=1e-6)
         a, b = eager(pts), export(pts)
     assert a.abs().max() > 0.1

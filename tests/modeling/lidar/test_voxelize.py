@@ -71,15 +71,16 @@ def test_grid_size_official_rounding():
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_matches_loop_reference(seed):
-    voxels, coors, num = check_equal(clustered_cloud(seed))
-    assert (num == 10).any() and (num == 1).any()
+    _voxels, coors, num = check_equal(clustered_cloud(seed))
+    assert (num == 10).any()
+    assert (num == 1).any()
     assert len(torch.unique(coors, dim=0)) == len(coors)
 
 
 @pytest.mark.parametrize("cap", [1, 37, 200])
 def test_voxel_cap_keeps_first_appearing_voxels(cap):
     pts = clustered_cloud(3)
-    voxels, coors, num = check_equal(pts, max_voxels=cap)
+    _voxels, coors, _num = check_equal(pts, max_voxels=cap)
     assert len(coors) == cap
 
 
@@ -101,7 +102,7 @@ def test_cell_boundaries_and_range_edges(exportable):
                     [0.15, 0.3, 0.2, 1, 0],
                     [-15.0001, 0.0, 0.0, 1, 0],
                     [0.45, 0.45, 0.6, 1, 0]], np.float32)
-    voxels, coors, num = check_equal(pts, exportable=exportable)
+    _voxels, coors, _num = check_equal(pts, exportable=exportable)
     assert coors[0].tolist() == [0, 0, 0]
     # float32: (15 - -15) / 0.15 = 199.99998, so x = 15.0 still lands in the last cell
     assert coors[1].tolist() == [199, 199, 25]
@@ -133,8 +134,11 @@ def test_non_finite_points_are_dropped(exportable):
 def test_empty_or_all_out_of_range(points, exportable):
     voxels, coors, num = hard_voxelize(torch.from_numpy(points), VOXEL, RANGE, 10, 120000,
                                        exportable=exportable)
-    assert voxels.shape == (0, 10, 5) and coors.shape == (0, 3) and num.shape == (0,)
-    assert coors.dtype == torch.int64 and num.dtype == torch.int64
+    assert voxels.shape == (0, 10, 5)
+    assert coors.shape == (0, 3)
+    assert num.shape == (0,)
+    assert coors.dtype == torch.int64
+    assert num.dtype == torch.int64
 
 
 def test_module_picks_cap_by_mode_and_mean():
@@ -142,7 +146,8 @@ def test_module_picks_cap_by_mode_and_mean():
     v = Voxelization(VOXEL, RANGE, max_num_points=4, max_voxels=[30, 20])
     assert len(v.train()(pts)[1]) == 30
     voxels, coors, num = v.eval()(pts)
-    assert len(coors) == 20 and num.max() <= 4
+    assert len(coors) == 20
+    assert num.max() <= 4
     mean = voxel_mean(voxels, num)
     torch.testing.assert_close(mean[0], voxels[0, :num[0]].mean(0))
 
@@ -152,7 +157,8 @@ def test_rejects_bad_shape():
         hard_voxelize(torch.zeros(10, 2), VOXEL, RANGE, 10, 100)
 
 
-@pytest.mark.parametrize("seed,max_points,max_voxels", [(6, 10, 120000), (7, 3, 120000), (8, 10, 50), (9, 1, 7)])
+@pytest.mark.parametrize(("seed", "max_points", "max_voxels"),
+                         [(6, 10, 120000), (7, 3, 120000), (8, 10, 50), (9, 1, 7)])
 def test_fused_means_match_loop_reference(seed, max_points, max_voxels):
     """The eager fused path (no padded voxels) against the per-point loop: same coords and
     counts, means within float32 rounding; clouds with duplicates, points over the point
@@ -165,18 +171,21 @@ def test_fused_means_match_loop_reference(seed, max_points, max_voxels):
                                                       max_points, max_voxels)
     np.testing.assert_array_equal(got_coors.numpy(), coors)
     np.testing.assert_array_equal(got_counts.numpy(), counts)
-    assert (counts == max_points).any() and len(coors) <= max_voxels
+    assert (counts == max_points).any()
+    assert len(coors) <= max_voxels
     ref = voxels.sum(1) / np.maximum(counts, 1)[:, None]
     np.testing.assert_allclose(means.numpy(), ref, rtol=1e-6, atol=1e-6)
 
 
 def test_fused_means_empty_cloud():
     means, coors, counts = hard_voxelize_mean(torch.zeros(0, 5), VOXEL, RANGE, 10, 100)
-    assert means.shape == (0, 5) and coors.shape == (0, 3) and counts.shape == (0,)
+    assert means.shape == (0, 5)
+    assert coors.shape == (0, 3)
+    assert counts.shape == (0,)
 
 
 @pytest.mark.parametrize("exportable", [False, True], ids=["eager", "export"])
-@pytest.mark.parametrize("seed,max_points,max_voxels", [(10, 10, 120000), (11, 3, 60), (12, 1, 7)])
+@pytest.mark.parametrize(("seed", "max_points", "max_voxels"), [(10, 10, 120000), (11, 3, 60), (12, 1, 7)])
 def test_grid_order_lists_the_same_voxels_sorted(exportable, seed, max_points, max_voxels):
     """``order="grid"``: the voxels the official rules keep (voxel cap by first appearance
     included), sorted by (x, y, z), from the eager and from the export formulation."""
@@ -195,7 +204,8 @@ def test_grid_order_lists_the_same_voxels_sorted(exportable, seed, max_points, m
     ref = (voxels.sum(1) / np.maximum(counts, 1)[:, None])[order]
     np.testing.assert_allclose(means.numpy(), ref, rtol=1e-6, atol=1e-6)
     occupied = len(loop_voxelize(pts, VOXEL, RANGE, max_points, 10**9)[1])
-    assert len(coors) == min(max_voxels, occupied) and (counts == max_points).any()
+    assert len(coors) == min(max_voxels, occupied)
+    assert (counts == max_points).any()
     assert (occupied > max_voxels) == (max_voxels < 120000), "the small caps must bind"
 
 
@@ -226,7 +236,8 @@ def test_module_formulations_agree(order):
     pts = torch.from_numpy(pts)
     eager = Voxelization(VOXEL, RANGE, max_num_points=4, max_voxels=[500, 200])
     export = Voxelization(VOXEL, RANGE, max_num_points=4, max_voxels=[500, 200], exportable=True)
-    assert not eager.exportable and export.exportable
+    assert not eager.exportable
+    assert export.exportable
     for mode in (True, False):
         eager.train(mode), export.train(mode)
         if order == "appearance":
@@ -234,7 +245,8 @@ def test_module_formulations_agree(order):
                 assert torch.equal(a, b)
         a, b = eager.means(pts, order=order), export.means(pts, order=order)
         assert len(a[1]) == (500 if mode else 200)
-        assert torch.equal(a[1], b[1]) and torch.equal(a[2], b[2])
+        assert torch.equal(a[1], b[1])
+        assert torch.equal(a[2], b[2])
         torch.testing.assert_close(a[0], b[0], rtol=1e-6, atol=1e-6)
 
 
@@ -243,7 +255,7 @@ def test_rejects_unknown_order():
         hard_voxelize(torch.zeros(10, 5), VOXEL, RANGE, 10, 100, order="random")
 
 
-@pytest.mark.parametrize("max_points,max_voxels", [(10, 120000), (3, 60)])
+@pytest.mark.parametrize(("max_points", "max_voxels"), [(10, 120000), (3, 60)])
 def test_export_formulation_ignores_the_order_of_tied_keys(monkeypatch, max_points, max_voxels):
     """The export formulation's sort may return tied keys in any order (OpenVINO's TopK does
     not keep input order): with ties handed back in reverse input order it still keeps each

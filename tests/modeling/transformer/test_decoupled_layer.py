@@ -7,12 +7,11 @@ import pytest
 import torch
 from torch import nn
 
+from admap.config.translate import DECOUPLED_LAYER, decoder_kwargs
 from admap.deploy.onnx_export import export_onnx_graph
 from admap.golden import Fixture
-from admap.config.translate import DECOUPLED_LAYER, decoder_kwargs
 from admap.modeling.transformer.decoder import DecoderLayer, MapTRDecoder
-from admap.modeling.transformer.decoupled_layer import (DecoupledDetrTransformerDecoderLayer,
-                                                        one2many_attn_mask)
+from admap.modeling.transformer.decoupled_layer import DecoupledDetrTransformerDecoderLayer, one2many_attn_mask
 from admap.modeling.transformer.head import reg_branch
 from tests import REPO
 
@@ -75,7 +74,7 @@ def test_config_mask_is_the_fixture_mask(golden_root):
     layer = MapTRDecoder(**decoder_kwargs(fixture.kwargs)).layers[0]
     assert torch.equal(layer.instance_attn_mask(18), want)
     assert layer.instance_attn_mask(6) is None  # inference: one2one queries only
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"7 instances; the layer is configured for 6 one2one \(\+ 12 one2many\)"):
         layer.instance_attn_mask(7)
 
 
@@ -132,7 +131,8 @@ def test_stack_keeps_one2one_independent_of_one2many():
         q2[split:] += 2.0
         ref2[:, split:] = torch.rand_like(ref2[:, split:])
         states2, refs2 = decoder(q2, pos, value, ref2, shapes, reg_branches=regs)
-    assert states.shape == (2, (ONE + MANY) * PTS, B, C) and refs.shape == (2, B, (ONE + MANY) * PTS, 2)
+    assert states.shape == (2, (ONE + MANY) * PTS, B, C)
+    assert refs.shape == (2, B, (ONE + MANY) * PTS, 2)
     assert (states2[:, :split] - states[:, :split]).abs().max() <= 1e-6
     assert (refs2[:, :, :split] - refs[:, :, :split]).abs().max() <= 1e-6
     assert (states2[:, split:] - states[:, split:]).abs().max() > 1e-2
@@ -146,8 +146,9 @@ def test_without_one2many_queries():
     q, pos = q[:, :1].expand(-1, B, -1), pos[:, :1].expand(-1, B, -1)
     with torch.no_grad():
         out = layer(q, pos, value, ref, shapes)
-    assert out.shape == (ONE * PTS, B, C) and torch.isfinite(out).all()
-    with pytest.raises(ValueError):
+    assert out.shape == (ONE * PTS, B, C)
+    assert torch.isfinite(out).all()
+    with pytest.raises(ValueError, match="queries are not instances of 3 points"):
         layer(q[:-1], pos[:-1], value, ref[:, :-1], shapes)
 
 
@@ -158,7 +159,7 @@ def test_admap_config_still_builds_admap_layers(golden_root):
     assert all(type(layer) is DecoderLayer for layer in MapTRDecoder(**kw).layers)
     bad = json.loads(json.dumps(meta["module_kwargs"]))
     bad["transformerlayers"]["type"] = DECOUPLED_LAYER  # ADMap attentions / order: rejected
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"unsupported operation_order .* for DecoupledDetrTransformerDecoderLayer"):
         decoder_kwargs(bad)
 
 

@@ -5,7 +5,6 @@ from torch import nn
 
 from admap.modeling.checkpoint import DEAD_HEAD_PREFIXES
 from admap.modeling.transformer.head import MapTRHead
-
 from tests.conftest import GOLDEN
 
 C, VEC, PTS, H, W = 32, 5, 4, 8, 6
@@ -43,7 +42,7 @@ def test_forward_shapes(bev):
     torch.testing.assert_close(box[..., 3], pts[..., 1].amax(-1) - pts[..., 1].amin(-1))
 
 
-@pytest.mark.parametrize("neck,final", [(NECK, 2), (dict(NECK, test_mode=True), 0), (None, 0)])
+@pytest.mark.parametrize(("neck", "final"), [(NECK, 2), (dict(NECK, test_mode=True), 0), (None, 0)])
 def test_forward_deploy_is_final_slice_of_forward(bev, neck, final):
     head = tiny_head(neck)
     assert head.final_stack == final
@@ -64,12 +63,16 @@ def test_decode_and_predict(bev):
         cls, pts = head.forward_deploy(bev)
         dec = head.decode(cls, pts)
         preds = head.predict(bev)
-    assert dec["scores"].shape == (2, 8) and dec["pts"].shape == (2, 8, PTS, 2)
-    assert dec["bboxes"].shape == (2, 8, 4) and dec["valid"].dtype == torch.bool
+    assert dec["scores"].shape == (2, 8)
+    assert dec["pts"].shape == (2, 8, PTS, 2)
+    assert dec["bboxes"].shape == (2, 8, 4)
+    assert dec["valid"].dtype == torch.bool
     assert dec["labels"].dtype == torch.int64
     assert torch.all(dec["scores"][:, :-1] >= dec["scores"][:, 1:])
-    assert len(preds) == 2 and preds[0]["pts"].shape[1:] == (PTS, 2)
-    assert dec["pts"][..., 0].abs().max() <= 15 and dec["pts"][..., 1].abs().max() <= 30
+    assert len(preds) == 2
+    assert preds[0]["pts"].shape[1:] == (PTS, 2)
+    assert dec["pts"][..., 0].abs().max() <= 15
+    assert dec["pts"][..., 1].abs().max() <= 30
 
 
 def test_train_vs_eval(bev):
@@ -128,7 +131,7 @@ def test_paper_size_key_layout():
         head = MapTRHead(neck=dict(in_channels=256, out_channels=[256, 512], layer_nums=[5, 5],
                                    layer_strides=[1, 2]))
     ours = {k: tuple(v.shape) for k, v in head.state_dict().items()}
-    skip = tuple(DEAD_HEAD_PREFIXES) + ("transformer.encoder.", "transformer.fuser.")
+    skip = (*DEAD_HEAD_PREFIXES, "transformer.encoder.", "transformer.fuser.")
     theirs = {k: v for k, v in _paper_keys().items() if not k.startswith(skip)}
     assert sorted(set(theirs) - set(ours)) == []
     assert sorted(set(ours) - set(theirs)) == []

@@ -6,11 +6,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from admap.modeling.fuser import ConvFuser
 from admap.modeling.transformer.attention import MultiheadAttention
 from admap.modeling.transformer.coder import MapTRNMSFreeCoder
 from admap.modeling.transformer.decoder import MapTRDecoder, inverse_sigmoid
 from admap.modeling.transformer.deformable_attention import CustomMSDeformableAttention
-from admap.modeling.fuser import ConvFuser
 from admap.modeling.transformer.head import reg_branch
 from admap.modeling.transformer.instance_attention import CustomInstanceSelfAttention
 from admap.modeling.transformer.neck import FastPN
@@ -114,7 +114,7 @@ def test_msda_matches_naive_bilinear_sampling():
 
 def test_msda_rejects_wrong_spatial_shape():
     attn = CustomMSDeformableAttention(C, HEADS, num_levels=1)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"spatial_shapes \[\(3, 4\)\] do not cover 10 values"):
         attn(torch.randn(4, 1, C), torch.randn(10, 1, C), torch.rand(1, 4, 1, 2), [(3, 4)])
 
 
@@ -194,8 +194,10 @@ def test_decoder_refinement_and_detach():
     q, pos, value, ref, shapes = _decoder_inputs()
     ref.requires_grad_(True)
     states, refs, pts = dec(q, pos, value, ref, shapes, reg_branches=regs, return_points=True)
-    assert states.shape == (2, VEC * PTS, B, C) and refs.shape == (2, B, VEC * PTS, 2)
-    assert not refs.requires_grad and pts.requires_grad
+    assert states.shape == (2, VEC * PTS, B, C)
+    assert refs.shape == (2, B, VEC * PTS, 2)
+    assert not refs.requires_grad
+    assert pts.requires_grad
     torch.testing.assert_close(refs, pts.detach())
     expected0 = (regs[0](states[0].permute(1, 0, 2)) + inverse_sigmoid(ref)).sigmoid()
     torch.testing.assert_close(pts[0], expected0)
@@ -243,7 +245,8 @@ def test_fastpn_outputs_and_deploy_path():
     assert torch.equal(neck.forward_deploy(x), outs[-1])
     torch.testing.assert_close(
         outs[-1], neck.channel_compress(torch.cat(outs[:2], dim=1)))
-    assert neck.blocks[0][1].eps == 1e-3 and neck.channel_compress[1].eps == 1e-5
+    assert neck.blocks[0][1].eps == 1e-3
+    assert neck.channel_compress[1].eps == 1e-5
     assert neck.deblocks[1][0].weight.shape == (32, 16, 2, 2)
 
 
@@ -285,4 +288,5 @@ def test_coder_topk_labels_boxes_and_range_mask():
     torch.testing.assert_close(out["bboxes"][0], want_box, atol=1e-5, rtol=0)
     assert out["valid"].tolist() == [[True, True, False, True]]
     kept = coder.to_list(out)[0]
-    assert kept["labels"].tolist() == [1, 2, 0] and kept["pts"].shape == (3, 5, 2)
+    assert kept["labels"].tolist() == [1, 2, 0]
+    assert kept["pts"].shape == (3, 5, 2)

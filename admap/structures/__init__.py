@@ -1,0 +1,1 @@
+"""Shared types below the model: the deploy input / output specs and their validation."""
