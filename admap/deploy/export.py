@@ -33,6 +33,7 @@ from admap.config.constants import MIN_DEPLOY_POINTS
 from admap.config.official import UnsupportedConfigError
 from admap.config.presets import PRESETS, ADMapConfig
 from admap.config.resolve import ConfigError, resolve_config
+from admap.deploy.beside import Beside, BesideError
 from admap.deploy.geometry import GEOMETRY_FILE, GeometryPlanner, ort_cell_index
 from admap.deploy.memory import peak_rss_mb
 from admap.deploy.model_dir import (
@@ -54,7 +55,6 @@ from admap.deploy.staging import StagingError, check_target, clean_stale, commit
 from admap.deploy.strip import (
     DeployModule,
     GeometryModule,
-    count_flops,
     one2many_drop_effect,
     removed_params,
     strip_for_deploy,
@@ -210,12 +210,14 @@ class Recorded:
     backend's outputs against several references without running it again."""
 
     def __init__(self, backend):
-        self.backend, self._outputs = backend, {}
+        self.backend, self._outputs, self.run_s = backend, {}, []
 
     def run(self, frame: dict) -> dict:
         key = id(frame)
         if key not in self._outputs:
+            t = time.perf_counter()
             self._outputs[key] = (frame, self.backend.run(frame))
+            self.run_s.append(round(time.perf_counter() - t, 2))
         return self._outputs[key][1]
 
 
@@ -242,6 +244,58 @@ def check_parity(reference, backends: dict, frames: list[dict]) -> list[dict]:
     if failures:
         raise ExportError("parity gate failed: " + "; ".join(failures))
     return figures
+
+
+class Answers:
+    """A reference whose answers were computed elsewhere (:func:`torch_references`), one per
+    frame of ``frames`` in order."""
+
+    def __init__(self, frames: list[dict], outputs: list[dict]):
+        self._outputs = {id(f): o for f, o in zip(frames, outputs, strict=True)}
+
+    def run(self, frame: dict) -> dict:
+        return self._outputs[id(frame)]
+
+
+def torch_references(model, stripped, frames: list[dict], torchscript: TorchScriptBackend | None = None) -> dict:
+    """The PyTorch side of the parity gate: the stripped model's eager outputs on each of
+    ``frames`` (its FLOPs counted on the first), the official inference of the full ``model``
+    on the first frame, the effect of dropping one-to-many queries, and the ``torchscript``
+    backend's outputs on each frame; with the seconds each took. Runs in :class:`Beside`'s
+    child, on the threads it has."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    threads = torch.get_num_threads()
+    seconds: dict[str, object] = {"threads": threads}
+    eager = EagerBackend(copy.deepcopy(stripped), threads=threads)
+    outputs, runs = [], []
+    for i, frame in enumerate(frames):
+        t = time.perf_counter()
+        if i == 0:  # the counter only watches the ops go by: the same outputs
+            with FlopCounterMode(display=False) as counter:
+                outputs.append(eager.run(frame))
+            flops = float(counter.get_total_flops())
+        else:
+            outputs.append(eager.run(frame))
+        runs.append(round(time.perf_counter() - t, 2))
+    seconds["eager_runs_s"] = runs
+    t = time.perf_counter()
+    official = OfficialBackend(model).run(frames[0])
+    seconds["official_run_s"] = round(time.perf_counter() - t, 2)
+    t = time.perf_counter()
+    drop_effect = one2many_drop_effect(model, frames)
+    seconds["one2many_drop_effect_s"] = round(time.perf_counter() - t, 2)
+    ts_outputs = []
+    if torchscript is not None:
+        torch.set_num_threads(threads)  # the backend was opened with the parent's threads
+        ts_runs = []
+        for frame in frames:
+            t = time.perf_counter()
+            ts_outputs.append(torchscript.run(frame))
+            ts_runs.append(round(time.perf_counter() - t, 2))
+        seconds["torchscript_runs_s"] = ts_runs
+    return {"flops": flops, "reference": outputs, "official": official, "drop_effect": drop_effect,
+            "torchscript": ts_outputs, "seconds": seconds}
 
 
 def preprocessing_recipe(cfg: ADMapConfig) -> dict:
@@ -366,49 +420,69 @@ def build_model_dir(out: Path, name: str, checkpoint=None, config=None, opset: i
     bound_json = binding(bound)
     timings = {}
     example = parity_frames(cfg, [trace_points], seed=seed + 100)[0]
-    with torch.no_grad():
-        flops = count_flops(stripped, {k: torch.from_numpy(v) for k, v in example.items()})
-    example = plan_example(wrapper, example)
-    _log(f"ONNX export (dynamo, opset {opset})")
-    t = time.perf_counter()
-    export_onnx(wrapper, example, out / ONNX_FILE, opset, {BINDING_KEY: bound_json})
-    export_geometry(wrapper, example, out / GEOMETRY_FILE, opset, {BINDING_KEY: bound_json})
-    timings["onnx_export_s"] = round(time.perf_counter() - t, 2)
-    _log("TorchScript trace")
-    t = time.perf_counter()
-    export_torchscript(wrapper, example, out / TS_FILE, {TS_BINDING_FILE: bound_json})
-    timings["torchscript_s"] = round(time.perf_counter() - t, 2)
-    ops, domains = onnx_op_types(out / ONNX_FILE)
-    geometry_ops, geometry_domains = onnx_op_types(out / GEOMETRY_FILE)
-    if domains or geometry_domains:
-        raise ExportError(f"graph uses non-standard op domains {sorted(set(domains) | set(geometry_domains))}")
-    _log(f"parity gate on frames with {list(parity_points) if cfg.fusion else [None]} points (0 = whole cloud)")
-    t = time.perf_counter()
     frames = parity_frames(cfg, list(parity_points) if cfg.fusion else [trace_points], seed=seed + 200)
     if cfg.fusion and any(int(f["points"].shape[0]) == trace_points for f in frames):
         raise ExportError("a parity frame has the tracing point count; choose other --parity-points")
-    reference = Recorded(EagerBackend(copy.deepcopy(stripped)))
-    layout = bound["geometry"]["plan"]
+    example = plan_example(wrapper, example)
+    _log("TorchScript trace")
+    t = time.perf_counter()
+    export_torchscript(wrapper, example, out / TS_FILE, {TS_BINDING_FILE: bound_json})
+    torchscript = TorchScriptBackend(out / TS_FILE, None, wrapper.sensor_names, wrapper.output_names)
+    timings["torchscript_s"] = round(time.perf_counter() - t, 2)
+    # the PyTorch side of the parity gate runs in a child process while this one traces the
+    # ONNX graph (Python on one core) and runs the ONNX backends
+    references = Beside(lambda: torch_references(model, stripped, frames, torchscript))
+    try:
+        _log(f"ONNX export (dynamo, opset {opset}); PyTorch and TorchScript parity runs beside it")
+        t = time.perf_counter()
+        export_onnx(wrapper, example, out / ONNX_FILE, opset, {BINDING_KEY: bound_json})
+        export_geometry(wrapper, example, out / GEOMETRY_FILE, opset, {BINDING_KEY: bound_json})
+        timings["onnx_export_s"] = round(time.perf_counter() - t, 2)
+        ops, domains = onnx_op_types(out / ONNX_FILE)
+        geometry_ops, geometry_domains = onnx_op_types(out / GEOMETRY_FILE)
+        if domains or geometry_domains:
+            raise ExportError(f"graph uses non-standard op domains {sorted(set(domains) | set(geometry_domains))}")
+        _log(f"parity gate on frames with {list(parity_points) if cfg.fusion else [None]} points (0 = whole cloud)")
+        t = time.perf_counter()
+        layout = bound["geometry"]["plan"]
 
-    def planner() -> GeometryPlanner:
-        return GeometryPlanner(ort_cell_index(out / GEOMETRY_FILE), layout)
+        def planner() -> GeometryPlanner:
+            return GeometryPlanner(ort_cell_index(out / GEOMETRY_FILE), layout)
 
-    backends = {"torchscript": Recorded(TorchScriptBackend(out / TS_FILE, None, wrapper.sensor_names,
-                                                           wrapper.output_names)),
-                "onnxruntime": Recorded(OrtBackend(out / ONNX_FILE, geometry=planner()))}
-    if openvino_available():
-        backends["openvino"] = Recorded(OpenVinoBackend(out / ONNX_FILE, geometry=planner()))
+        opened = {"onnxruntime": lambda: OrtBackend(out / ONNX_FILE, geometry=planner())}
+        if openvino_available():
+            opened["openvino"] = lambda: OpenVinoBackend(out / ONNX_FILE, geometry=planner())
+        backends, open_s = {}, {}
+        for key, make in opened.items():
+            t_open = time.perf_counter()
+            backends[key] = Recorded(make())
+            open_s[key] = round(time.perf_counter() - t_open, 2)
+            for frame in frames:
+                backends[key].run(frame)
+        t_wait = time.perf_counter()
+        try:
+            ref = references.result()
+        except BesideError as exc:
+            raise ExportError(f"the PyTorch reference failed: {str(exc).splitlines()[0]}") from None
+    except BaseException:
+        references.cancel()
+        raise
+    timings["reference_wait_s"] = round(time.perf_counter() - t_wait, 2)
+    reference = Answers(frames, ref["reference"])
+    backends = {"torchscript": Answers(frames, ref["torchscript"]), **backends}
     figures = check_parity(reference, backends, frames)
     timings["parity_s"] = round(time.perf_counter() - t, 2)
-    _log("stripped model and exported graph against the official inference of the full model")
-    t = time.perf_counter()
+    timings["parity_open_s"] = open_s
+    timings["parity_runs_s"] = {k: b.run_s for k, b in backends.items() if isinstance(b, Recorded)}
+    timings["references_s"] = {**ref["seconds"], "process_peak_rss_mb": round(references.peak_rss_mb, 1),
+                               "in_a_child_process": references.forked}
     try:
         # the first (smaller) parity frame: the full training structure runs every stack
-        official = check_parity(OfficialBackend(model), {"torch_stripped": reference, **backends}, frames[:1])
+        official = check_parity(Answers(frames[:1], [ref["official"]]), {"torch_stripped": reference, **backends},
+                                frames[:1])
     except ExportError as exc:
         raise ExportError(f"stripping changed the official inference: {exc}") from None
-    drop_effect = one2many_drop_effect(model, frames)
-    timings["official_parity_s"] = round(time.perf_counter() - t, 2)
+    flops, drop_effect = ref["flops"], ref["drop_effect"]
     del reference, backends
     (out / TRITON_CONFIG).write_text(triton_config(cfg, name))
     import onnx
@@ -417,6 +491,9 @@ def build_model_dir(out: Path, name: str, checkpoint=None, config=None, opset: i
     n_params = sum(p.numel() for p in stripped.parameters())
     n_full = sum(p.numel() for p in model.parameters())
     timings["total_s"] = round(time.perf_counter() - t0, 2)
+    # loading, stripping, planning the example, the manifest
+    timings["other_s"] = round(timings["total_s"] - sum(timings[k] for k in (
+        "onnx_export_s", "torchscript_s", "parity_s")), 2)
     manifest = {
         "format": "admap-model", "format_version": 2, "model_id": None, **bound,
         "weights": weights,
@@ -441,6 +518,7 @@ def build_model_dir(out: Path, name: str, checkpoint=None, config=None, opset: i
                          "frames": official},
                      **({"one2many_drop_effect": drop_effect} if drop_effect is not None else {})},
         "params": n_params, "gflops": round(flops / 1e9, 3),
+        "gflops_counted_on": "the eager deploy forward of the first parity frame (torch's FLOP counter)",
         "export": {"timings": timings, "peak_rss_mb": round(peak_rss_mb(), 1)},
         "versions": {"admap": admap.__version__, "torch": torch.__version__, "onnx": onnx.__version__,
                      "onnxruntime": onnxruntime.__version__, "numpy": np.__version__,

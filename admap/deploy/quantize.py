@@ -33,13 +33,15 @@ from admap.deploy.parity_frames import parity_frames
 from admap.deploy.runtime import OrtBackend, cpu_flags, geometry_planner
 from admap.deploy.triton import CONFIG_FILE as TRITON_CONFIG
 from admap.deploy.triton import triton_config
-from admap.modeling.stages import REST, stage_of
+from admap.modeling.stages import REST, ordered, stage_of
 
 WEIGHTED_OPS = ("Conv", "MatMul", "Gemm")
 CALIBRATION_SEED = 5000
 DRIFT_SEED = 9000
 
 QUANTIZED_STAGES = ("image backbone+FPN", "DepthNet", "LSS convs", "fuser", "MPN", "decoder")
+# outputs in score order: they compare element by element only while the order holds
+SCORE_ORDERED = ("scores", "labels", "pts")
 
 
 class QuantizeError(RuntimeError):
@@ -224,6 +226,81 @@ def drift(reference: dict, got: dict, cfg: ADMapConfig | None = None) -> dict:
     if cfg is not None:
         row["elements_matched_0.5m"] = element_agreement(cfg, reference, got)
     return row
+
+
+def stage_outputs(model) -> dict[str, list[str]]:
+    """Stage -> the float tensors its nodes make that another stage's node reads, or that are
+    per-query graph outputs (``model``: an fp32 ``onnx.ModelProto``): the values one stage
+    hands on."""
+    from onnx import TensorProto
+
+    stages = node_stages(model)
+    made_by = {t: stages[n.name] for n in model.graph.node for t in n.output}
+    floats = {v.name for v in [*model.graph.value_info, *model.graph.output]
+              if v.type.tensor_type.elem_type == TensorProto.FLOAT}
+    out: dict[str, set[str]] = {}
+    for node in model.graph.node:
+        for t in node.input:
+            if t in floats and made_by.get(t, stages[node.name]) != stages[node.name]:
+                out.setdefault(made_by[t], set()).add(t)
+    for v in model.graph.output:
+        if v.name in floats and v.name in made_by and v.name not in SCORE_ORDERED:
+            out.setdefault(made_by[v.name], set()).add(v.name)
+    return {s: sorted(out[s]) for s in ordered(out)}
+
+
+def _probe_session(model, names: list[str], threads: int | None):
+    """An ONNX Runtime session over ``model`` (a ``ModelProto``, changed in place) that also
+    outputs those of the tensors ``names`` that its nodes make."""
+    import onnxruntime
+    from onnx import TensorProto, helper
+
+    present = {o.name for o in model.graph.output}
+    made = {t for n in model.graph.node for t in n.output}
+    model.graph.output.extend(helper.make_tensor_value_info(t, TensorProto.FLOAT, None)
+                              for t in names if t not in present and t in made)
+    so = onnxruntime.SessionOptions()
+    so.enable_cpu_mem_arena = False
+    if threads:
+        so.intra_op_num_threads = int(threads)
+    return onnxruntime.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+
+def stage_drift(fp32_path: str | Path, int8_path: str | Path, feeds: Iterable[dict[str, np.ndarray]],
+                threads: int | None = None) -> list[dict]:
+    """Where the int8 error comes from: for each stage (in the order of the stage table), the error of the
+    values it hands on (:func:`stage_outputs`) in the int8 graph against the fp32 graph on
+    ``feeds`` (main-graph inputs), over all its tensors and the frames: relative RMS error
+    (``||int8 - fp32|| / ||fp32||``) and max abs error. The error is cumulative: a stage's
+    row holds what the stages before it passed in, so the stage where it grows is where it
+    is made (exact fp32 stages fed only by the inputs stay at 0)."""
+    import onnx
+
+    boundaries = stage_outputs(onnx.load(str(fp32_path), load_external_data=False))
+    names = [t for ts in boundaries.values() for t in ts]
+    feeds = list(feeds)
+
+    def values(path) -> list[dict[str, np.ndarray]]:
+        session = _probe_session(onnx.load(str(path)), names, threads)  # one graph in memory at a time
+        inputs = [i.name for i in session.get_inputs()]
+        outputs = [o.name for o in session.get_outputs()]
+        return [{t: v for t, v in zip(outputs, session.run(None, {k: np.ascontiguousarray(f[k]) for k in inputs}),
+                                      strict=True) if t in names} for f in feeds]
+
+    reference = values(fp32_path)
+    sums = {s: np.zeros(3) for s in boundaries}  # squared error, squared value, max abs error
+    for a, b in zip(reference, values(int8_path), strict=True):
+        for stage, tensors in boundaries.items():
+            for t in tensors:
+                if t not in a or t not in b or not a[t].size:
+                    continue
+                x, y = a[t].astype(np.float64), b[t].astype(np.float64)
+                sums[stage] += (np.square(y - x).sum(), np.square(x).sum(), 0.0)
+                sums[stage][2] = max(sums[stage][2], float(np.abs(y - x).max()))
+    worst = {s: {"rel_rms_err": float(np.sqrt(e / v)) if v else float(e > 0), "max_abs_err": float(m)}
+             for s, (e, v, m) in sums.items()}
+    return [{"stage": s, "tensors": len(boundaries[s]), "quantized": s in QUANTIZED_STAGES,
+             **{k: float(f"{v:.4g}") for k, v in worst[s].items()}} for s in boundaries]
 
 
 def calibration_session(augmented: str | Path):
@@ -421,6 +498,11 @@ def quantize_into(md: ModelDir, out: Path, name: str, calibration: str | Path | 
         rows.append({"num_points": int(frame["points"].shape[0]) if "points" in frame else None,
                      **drift(ref, got, cfg)})
     del ref_backend, q_backend
+    per_stage = stage_drift(md.file("onnx"), out / ONNX_FILE,
+                            (planner.feeds(f) if planner is not None else f for f in held_out), threads)
+    for row in per_stage:
+        log(f"  drift after {row['stage']}: rel RMS {row['rel_rms_err']:.3g}, max abs {row['max_abs_err']:.3g}"
+            f"{' (quantized)' if row['quantized'] else ''}")
     gate = INT8_GATE if gate is None else gate
     failures = check_drift(rows, gate)
     if failures:
@@ -442,6 +524,7 @@ def quantize_into(md: ModelDir, out: Path, name: str, calibration: str | Path | 
                          "products, layer norms, the coder: everything without a constant weight or outside the "
                          "quantized stages",
             "nodes_per_stage": q_per_stage,
+            "stage_drift": per_stage,
             "time_s": round(quant_s, 1)},
         "parity": {"reference": "the fp32 graph on ONNX Runtime (CPU)", "gated": True,
                    "gate": {k: {kind: bound} for k, (kind, bound) in gate.items()},

@@ -30,6 +30,26 @@ def _builds(target: Path) -> list[Path]:
     return sorted(target.parent.glob(f".{target.name}.export-*"))
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
 def _export(*args, timeout=1200) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, TO_ONNX, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
 
@@ -54,11 +74,17 @@ def test_killed_then_failed_export_leave_the_old_model(fusion_model, tmp_path):
             assert proc.poll() is None, "the export ended before writing its graph"
             assert time.monotonic() < deadline, "no graph written within 900 s"
             time.sleep(0.05)
+        children = _children(proc.pid)
+        assert children, "the PyTorch references run in a child process while the graph is exported"
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.kill()
         proc.wait(30)
     assert proc.returncode == -signal.SIGKILL
+    deadline = time.monotonic() + 30
+    while any(_alive(c) for c in children):  # the reference process dies with the export
+        assert time.monotonic() < deadline, f"reference processes {children} outlived the killed export"
+        time.sleep(0.05)
     assert _snapshot(target) == before  # every file, byte for byte
     ModelDir.open(target)
     (stale,) = _builds(target)

@@ -17,6 +17,7 @@ from admap.deploy.frame_inputs import frame_inputs
 from admap.deploy.quantize import (
     INT8_GATE,
     QUANTIZED_STAGES,
+    SCORE_ORDERED,
     WEIGHTED_OPS,
     FrameReader,
     QuantizeError,
@@ -27,11 +28,13 @@ from admap.deploy.quantize import (
     quantizable_nodes,
     quantize_model_dir,
     reduce_range_needed,
+    stage_outputs,
     worst_drift,
 )
 from admap.deploy.runtime import ModelDir, OrtBackend
 from admap.deploy.sample_inputs import sample_inputs
 from admap.deploy.triton import check_triton_entry
+from admap.modeling.stages import ordered
 from tests import REPO
 
 EXACT_STAGES = ("voxelization", "sparse encoder", "LSS geometry+pooling")
@@ -114,6 +117,31 @@ def test_exact_stages_are_untouched(fusion_model, int8_model):
     assert readers["decoder"] > 0
     assert {"image backbone+FPN", "decoder"} <= set(QUANTIZED_STAGES)
     assert not set(readers) & set(EXACT_STAGES), readers
+
+
+def test_stage_drift_says_where_the_int8_error_is_made(fusion_model, int8_model):
+    """The manifest's per-stage drift: every stage that hands values on, in pipeline order;
+    the lidar stages (fp32, fed only by the points) carry no error, the first quantized stage
+    does, and the head's outputs carry what the parity rows measured."""
+    fp32 = onnx.load(str(ModelDir.open(fusion_model).file("onnx")), load_external_data=False)
+    boundaries = stage_outputs(fp32)
+    assert list(boundaries) == ordered(boundaries)
+    assert {"image backbone+FPN", "voxelization", "sparse encoder", "fuser", "MPN", "decoder"} <= set(boundaries)
+    outputs = {o.name for o in fp32.graph.output}
+    assert outputs & {"cls_logits", "pts_norm"} <= {t for ts in boundaries.values() for t in ts}
+    rows = int8_model[1]["quantization"]["stage_drift"]
+    assert [r["stage"] for r in rows] == list(boundaries)
+    by = {r["stage"]: r for r in rows}
+    for stage in ("voxelization", "sparse encoder"):
+        assert by[stage]["rel_rms_err"] < 1e-6, by[stage]
+        assert not by[stage]["quantized"]
+    assert by["image backbone+FPN"]["quantized"]
+    assert 1e-4 < by["image backbone+FPN"]["rel_rms_err"] < 0.5, by["image backbone+FPN"]
+    assert not set(SCORE_ORDERED) & {t for ts in boundaries.values() for t in ts}
+    made_by = {t: stage for stage, ts in boundaries.items() for t in ts}
+    worst = worst_drift(int8_model[1])
+    for name in ("cls_logits", "pts_norm"):
+        assert by[made_by[name]]["max_abs_err"] >= 0.99 * worst[f"{name}.max_abs_err"], name
 
 
 def test_int8_runs_awkward_clouds_close_to_fp32(fusion_model, int8_model):
