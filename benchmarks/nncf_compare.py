@@ -171,8 +171,8 @@ def _child_nncf(md, variant: str, out: Path, threads) -> dict:
 
 
 def _child(args) -> int:
+    from admap.deploy.memory import peak_rss_mb
     from admap.deploy.runtime import ModelDir
-    from admap.evaluation.memory import peak_rss_mb
 
     md = ModelDir.open(args.model)
     out = Path(args.child_out)

@@ -132,7 +132,7 @@ class PlannedPooling(nn.Module):
         self.lss = lss
 
     def forward(self, depth, context, pair_entry, cell_pairs, cell_slot):
-        return pool_planned(depth, context, pair_entry, cell_pairs, cell_slot)
+        return pool_planned(depth, context, pair_entry, cell_pairs, cell_slot, self.lss.grid)
 
 
 class CellIndex(_Stage):

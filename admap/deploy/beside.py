@@ -22,6 +22,8 @@ import sys
 import traceback
 from collections.abc import Callable
 
+from admap.deploy.memory import peak_rss_mb
+
 _PR_SET_PDEATHSIG = 1
 
 
@@ -35,17 +37,6 @@ def _die_with_parent() -> bool:
         return libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
-
-
-def _peak_rss_mib() -> float:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
 
 
 class Beside:
@@ -70,7 +61,7 @@ class Beside:
                 import torch
 
                 torch.set_num_threads(1)  # the parent's OpenMP pool does not exist after fork
-                payload = ("ok", job(), _peak_rss_mib())
+                payload = ("ok", job(), peak_rss_mb())
             except BaseException as exc:
                 payload = ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=4)}", 0.0)
                 code = 1

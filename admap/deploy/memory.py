@@ -26,9 +26,16 @@ def rss_mb() -> float:
 
 
 def peak_rss_mb() -> float:
-    """This process's peak resident set size (VmHWM, MiB); 0 where unknown."""
+    """This process's peak resident set size (MiB): Linux's ``VmHWM``; without ``/proc``,
+    ``ru_maxrss`` (where the carry-over across ``exec`` above does not arise)."""
     kib = _status_kib("VmHWM")
-    return 0.0 if kib is None else kib / 1024
+    if kib is not None:
+        return kib / 1024
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
 
 class PeakRSS:

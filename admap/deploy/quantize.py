@@ -268,12 +268,14 @@ def _probe_session(model, names: list[str], threads: int | None):
 
 def stage_drift(fp32_path: str | Path, int8_path: str | Path, feeds: Iterable[dict[str, np.ndarray]],
                 threads: int | None = None) -> list[dict]:
-    """Where the int8 error comes from: for each stage (in the order of the stage table), the error of the
-    values it hands on (:func:`stage_outputs`) in the int8 graph against the fp32 graph on
-    ``feeds`` (main-graph inputs), over all its tensors and the frames: relative RMS error
-    (``||int8 - fp32|| / ||fp32||``) and max abs error. The error is cumulative: a stage's
-    row holds what the stages before it passed in, so the stage where it grows is where it
-    is made (exact fp32 stages fed only by the inputs stay at 0)."""
+    """Where the int8 error comes from: for each stage (in stage-table order), the error of
+    what it hands on (:func:`stage_outputs`) in the int8 graph against the fp32 graph on
+    ``feeds`` (main-graph inputs), over the frames: the relative RMS error
+    (``||int8 - fp32|| / ||fp32||``) of its main output (its largest tensor, the map or
+    features it hands on: smaller tensors of other scales, such as calibration vectors, would
+    dilute a pooled figure) and the max abs error over all its tensors. The error is
+    cumulative: a stage's row holds what the stages before it passed in, so the stage where
+    it grows is where it is made (exact fp32 stages fed only by the inputs stay at 0)."""
     import onnx
 
     boundaries = stage_outputs(onnx.load(str(fp32_path), load_external_data=False))
@@ -288,19 +290,25 @@ def stage_drift(fp32_path: str | Path, int8_path: str | Path, feeds: Iterable[di
                                       strict=True) if t in names} for f in feeds]
 
     reference = values(fp32_path)
-    sums = {s: np.zeros(3) for s in boundaries}  # squared error, squared value, max abs error
+    sums: dict[str, np.ndarray] = {}  # tensor -> squared error, squared value, max abs error, elements
     for a, b in zip(reference, values(int8_path), strict=True):
-        for stage, tensors in boundaries.items():
-            for t in tensors:
-                if t not in a or t not in b or not a[t].size:
-                    continue
+        for t in names:
+            if t in a and t in b and a[t].size:
                 x, y = a[t].astype(np.float64), b[t].astype(np.float64)
-                sums[stage] += (np.square(y - x).sum(), np.square(x).sum(), 0.0)
-                sums[stage][2] = max(sums[stage][2], float(np.abs(y - x).max()))
-    worst = {s: {"rel_rms_err": float(np.sqrt(e / v)) if v else float(e > 0), "max_abs_err": float(m)}
-             for s, (e, v, m) in sums.items()}
+                row = sums.setdefault(t, np.zeros(4))
+                row[:2] += (np.square(y - x).sum(), np.square(x).sum())
+                row[2], row[3] = max(row[2], float(np.abs(y - x).max())), x.size
+    worst = {}
+    for stage, tensors in boundaries.items():
+        seen = [t for t in tensors if t in sums]
+        main = max(seen, key=lambda t: sums[t][3], default=None)
+        e, v = (sums[main][0], sums[main][1]) if main else (0.0, 0.0)
+        worst[stage] = {"rel_rms_err": float(np.sqrt(e / v)) if v else float(e > 0),
+                        "max_abs_err": max((float(sums[t][2]) for t in seen), default=0.0),
+                        "main_tensor": main}
     return [{"stage": s, "tensors": len(boundaries[s]), "quantized": s in QUANTIZED_STAGES,
-             **{k: float(f"{v:.4g}") for k, v in worst[s].items()}} for s in boundaries]
+             "main_tensor": worst[s]["main_tensor"],
+             **{k: float(f"{worst[s][k]:.4g}") for k in ("rel_rms_err", "max_abs_err")}} for s in boundaries]
 
 
 def calibration_session(augmented: str | Path):

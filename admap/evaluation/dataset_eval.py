@@ -19,10 +19,10 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from admap.config.presets import ADMapConfig
+from admap.deploy.memory import peak_rss_mb
 from admap.deploy.runtime import ModelDir
 from admap.evaluation.frame_runner import FRAME_PHASES, FrameJob, open_model, run_local
 from admap.evaluation.journal import Journal, elements_from_json, journal_header, journal_path, read_journal
-from admap.evaluation.memory import peak_rss_mb
 from admap.evaluation.shard import Shard
 from admap.evaluation.sources import Source
 

@@ -23,8 +23,8 @@ import time
 from collections import Counter, deque
 from dataclasses import replace
 
+from admap.deploy.memory import peak_rss_mb
 from admap.evaluation.frame_runner import FrameFailed, FrameJob, FrameRunner, worker_name
-from admap.evaluation.memory import peak_rss_mb
 
 
 class RayEvalError(RuntimeError):

@@ -27,15 +27,19 @@ def _pool(index, depth, context, grid):
     n, d, fh, fw = depth.shape
     plan = plan_cells(index, grid, n, d, fh * fw)
     args = [torch.from_numpy(plan[k]) for k in PLAN_INPUTS]
-    return plan, pool_planned(torch.from_numpy(depth), torch.from_numpy(context), *args).numpy()
+    nx, ny, nz = grid
+    bev = pool_planned(torch.from_numpy(depth), torch.from_numpy(context), *args, grid).numpy()
+    assert bev.shape == (1, nz * context.shape[1], ny, nx)  # the BEV map, z-major channels
+    return plan, bev.reshape(nz, context.shape[1], ny * nx)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_planned_sums_equal_the_float64_sums(seed):
+@pytest.mark.parametrize(("seed", "nz"), [(0, 1), (1, 1), (2, 3)])
+def test_planned_sums_equal_the_float64_sums(seed, nz):
     """Entries outside the grid, a pixel whose two bins share a cell, cells seen by
-    several cameras: each cell equals its float64 sum to float32 rounding."""
+    several cameras, one or several z levels: each cell equals its float64 sum to float32
+    rounding."""
     rng = np.random.default_rng(seed)
-    grid, n, d, fh, fw, c = (7, 5, 1), 3, 4, 2, 3, 8
+    grid, n, d, fh, fw, c = (7, 5, nz), 3, 4, 2, 3, 8
     rows = grid[0] * grid[1] * grid[2]
     index = rng.integers(0, rows + 1, size=n * d * fh * fw)  # rows = outside the grid
     index[rng.random(index.size) < 0.3] = rows
@@ -46,7 +50,7 @@ def test_planned_sums_equal_the_float64_sums(seed):
     context = rng.standard_normal((n, c, fh, fw), dtype=np.float32)
     plan, got = _pool(index, depth, context, grid)
     ref = _reference(index, depth, context, grid)
-    assert got.shape == ref.shape == (1, c, grid[0] * grid[1])
+    assert got.shape == ref.shape == (nz, c, grid[0] * grid[1])
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-6)
     assert np.count_nonzero(np.abs(ref).sum(1)) == len(set(index[index < rows].tolist()))
     assert plan["lss_pair_entry"].shape[1] >= MIN_PLAN_DIM

@@ -205,17 +205,22 @@ def pool_cells(weights: torch.Tensor, table: torch.Tensor, plan: CellPlan) -> to
 
 
 def pool_planned(depth: torch.Tensor, context: torch.Tensor, pair_entry: torch.Tensor,
-                 cell_pairs: torch.Tensor, cell_slot: torch.Tensor) -> torch.Tensor:
-    """Cell sums (nz, C, ny * nx) of ``depth * context`` by a pair plan
+                 cell_pairs: torch.Tensor, cell_slot: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+    """Cell sums (1, nz * C, ny, nx) of ``depth * context`` by a pair plan
     (:mod:`admap.structures.cell_plan`): depth (N, D, fH, fW), context (N, C, fH, fW),
-    ``pair_entry`` (N, P, fH * fW), ``cell_pairs`` (K, J), ``cell_slot`` (nz, ny * nx).
+    ``pair_entry`` (N, P, fH * fW), ``cell_pairs`` (K, J), ``cell_slot`` (nz, ny * nx),
+    ``grid`` (nx, ny, nz).
 
     Pair weights ``W`` (N, P, hw) are gathered from the depth weights (index E: a zero),
     ``W @ context^T`` gives every pair's feature (a plain sum over its pixels), each hit cell
     sums its pairs (index N * P: a zero row) and each BEV cell reads its hit cell (index K:
-    a zero row). Gathers and one batched matmul: no scatter, static ranks."""
+    a zero row). Gathers and one batched matmul: no scatter, static ranks. The BEV comes out
+    of the last gather channels-last and is turned to channels-first by one 4-D
+    ``(0, 3, 1, 2)`` transpose, the form ONNX Runtime folds into the layout change of the
+    convolution that reads it."""
     n, p, hw = pair_entry.shape
     c = context.shape[1]
+    nx, ny, nz = grid
     weights = torch.cat((depth.reshape(-1), depth.new_zeros(1)))
     w = weights.index_select(0, pair_entry.reshape(-1)).view(n, p, hw)
     pairs = torch.matmul(w, context.reshape(n, c, hw).transpose(1, 2)).reshape(n * p, c)
@@ -223,8 +228,8 @@ def pool_planned(depth: torch.Tensor, context: torch.Tensor, pair_entry: torch.T
     k, j = cell_pairs.shape
     cells = pairs.index_select(0, cell_pairs.reshape(-1)).view(k, j, c).sum(1)
     cells = torch.cat((cells, cells.new_zeros(1, c)))
-    nz, hw_bev = cell_slot.shape
-    return cells.index_select(0, cell_slot.reshape(-1)).view(nz, hw_bev, c).permute(0, 2, 1)
+    bev = cells.index_select(0, cell_slot.reshape(-1)).view(nz, ny, nx, c).permute(0, 3, 1, 2)
+    return bev if nz == 1 else bev.reshape(1, nz * c, ny, nx)
 
 
 def bev_pool_sum(feats: torch.Tensor, geom: torch.Tensor, dx: torch.Tensor, bx: torch.Tensor,
@@ -397,6 +402,6 @@ class LSSTransform(nn.Module):
         if plan_inputs is None:
             bev_pooled = self.pool(depth, context, plan, b).reshape(b, nz * self.C, ny, nx)
         else:
-            bev_pooled = pool_planned(depth, context, *plan_inputs).reshape(b, nz * self.C, ny, nx)
+            bev_pooled = pool_planned(depth, context, *plan_inputs, self.grid)
         return dict(bev=self.downsample(bev_pooled), depth=depth.view(b, n, self.D, fh, fw),
                     mlp_input=mlp_input, geom=geom, bev_pooled=bev_pooled)
