@@ -77,13 +77,14 @@ def _rss_mb() -> float:
 def _calibration(md, threads):
     """The shipped quantizer's calibration frames, each with its LSS cell plan."""
     from admap.config.presets import ADMapConfig
+    from admap.deploy.geometry import graph_feeds
     from admap.deploy.quantize import calibration_frames
     from admap.deploy.runtime import geometry_planner
 
     cfg = ADMapConfig.from_dict(md.manifest["config"])
     frames, _ = calibration_frames(cfg, CALIBRATION_COUNT)
     planner = geometry_planner(md, threads)
-    return [planner.feeds(f) if planner is not None else f for f in frames], planner
+    return [graph_feeds(planner, f) for f in frames], planner
 
 
 def _child_ort(md, out: Path, threads) -> dict:

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from admap.deploy.geometry import graph_feeds
 from admap.deploy.runtime import ModelDir, OpenVinoBackend, OpenVinoInt8Backend, OrtBackend
 from admap.modeling.stages import REST, ordered
 
@@ -186,7 +187,7 @@ def openvino_stage_breakdown(model: ModelDir, inputs: dict, threads: int, iters:
     stages = graph_stages(model)
     runner = (OpenVinoInt8Backend if backend == "openvino-int8" else OpenVinoBackend)(model, threads, profile=True)
     request = runner.request
-    feeds = runner.geometry.feeds(inputs) if runner.geometry is not None else inputs  # the kept plan: timed as served
+    feeds = graph_feeds(runner.geometry, inputs)  # the kept plan: timed as served
     feed = {k: np.ascontiguousarray(feeds[k]) for k in runner.input_names}
     request.infer(feed, share_inputs=True)
     first = _layer_us(request.get_profiling_info())

@@ -75,7 +75,6 @@ class Beside:
 
     def result(self):
         if not self.forked:
-            self.peak_rss_mb = 0.0
             return self._job()
         if self._read is None:
             raise BesideError("result already taken")

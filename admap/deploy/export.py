@@ -287,7 +287,6 @@ def torch_references(model, stripped, frames: list[dict], torchscript: TorchScri
     seconds["one2many_drop_effect_s"] = round(time.perf_counter() - t, 2)
     ts_outputs = []
     if torchscript is not None:
-        torch.set_num_threads(threads)  # the backend was opened with the parent's threads
         ts_runs = []
         for frame in frames:
             t = time.perf_counter()

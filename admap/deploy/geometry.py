@@ -86,6 +86,12 @@ class GeometryPlanner:
         return {**inputs, **{k: plan[k] for k in PLAN_INPUTS}}
 
 
+def graph_feeds(planner: GeometryPlanner | None, inputs: Mapping[str, np.ndarray]) -> Mapping[str, np.ndarray]:
+    """What a main graph takes: ``inputs`` with ``planner``'s plan inputs added, or ``inputs``
+    as they are for a graph that takes no plan (``planner`` None)."""
+    return inputs if planner is None else planner.feeds(inputs)
+
+
 def ort_cell_index(path, threads: int = 1) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
     """The geometry graph at ``path`` as a function, on one ONNX Runtime session (a small
     graph run once per calibration; float32 math, so every backend shares its cells)."""

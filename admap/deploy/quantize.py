@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from admap.config.presets import ADMapConfig
-from admap.deploy.geometry import GEOMETRY_FILE
+from admap.deploy.geometry import GEOMETRY_FILE, graph_feeds
 from admap.deploy.model_dir import BINDING_KEY, ONNX_FILE, ModelDir, binding, write_manifest
 from admap.deploy.parity_frames import parity_frames
 from admap.deploy.runtime import OrtBackend, cpu_flags, geometry_planner
@@ -462,8 +462,7 @@ def quantize_into(md: ModelDir, out: Path, name: str, calibration: str | Path | 
     t = time.perf_counter()
     planner = geometry_planner(md, threads)
     graph_inputs = md.graph_input_names
-    if planner is not None:  # one frame at a time, with its (kept) plan
-        frames = (planner.feeds(f) for f in frames)
+    frames = (graph_feeds(planner, f) for f in frames)  # one frame at a time, with its (kept) plan
     quantize_onnx(md.file("onnx"), out / ONNX_FILE, frames, graph_inputs,
                   [n for names in nodes.values() for n in names], reduce_range)
     quant_s = time.perf_counter() - t
@@ -507,7 +506,7 @@ def quantize_into(md: ModelDir, out: Path, name: str, calibration: str | Path | 
                      **drift(ref, got, cfg)})
     del ref_backend, q_backend
     per_stage = stage_drift(md.file("onnx"), out / ONNX_FILE,
-                            (planner.feeds(f) if planner is not None else f for f in held_out), threads)
+                            (graph_feeds(planner, f) for f in held_out), threads)
     for row in per_stage:
         log(f"  drift after {row['stage']}: rel RMS {row['rel_rms_err']:.3g}, max abs {row['max_abs_err']:.3g}"
             f"{' (quantized)' if row['quantized'] else ''}")

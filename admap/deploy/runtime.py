@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from admap.deploy.cpu import cpu_flags, num_threads
-from admap.deploy.geometry import GeometryPlanner, ort_cell_index
+from admap.deploy.geometry import GeometryPlanner, graph_feeds, ort_cell_index
 from admap.deploy.model_dir import MANIFEST, ONNX_DATA_FILE, ONNX_FILE, TS_FILE, ModelDir, ModelDirError, sha256_file
 from admap.structures.cell_plan import PLAN_INPUTS
 
@@ -92,7 +92,7 @@ class OrtBackend:
         self.geometry = _planner(model, threads, geometry, geometry_cache, self.input_names)
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        feeds = self.geometry.feeds(inputs) if self.geometry is not None else inputs
+        feeds = graph_feeds(self.geometry, inputs)
         out = self.session.run(None, {k: np.ascontiguousarray(feeds[k]) for k in self.input_names})
         return dict(zip(self.output_names, out))
 
@@ -124,7 +124,7 @@ class OpenVinoBackend:
         self.geometry = _planner(model, threads, geometry, geometry_cache, self.input_names)
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        feeds = self.geometry.feeds(inputs) if self.geometry is not None else inputs
+        feeds = graph_feeds(self.geometry, inputs)
         res = self.request.infer({k: np.ascontiguousarray(feeds[k]) for k in self.input_names})
         return {name: np.array(res[port]) for name, port in zip(self.output_names, self.compiled.outputs)}
 
